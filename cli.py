@@ -138,6 +138,14 @@ def cmd_analyze(args) -> int:
     return 0
 
 
+def cmd_ct(args) -> int:
+    from phantomgen.ctsim import simulate_ct_file
+
+    path = simulate_ct_file(args.subject, args.out, seed=args.seed)
+    print(f"wrote {path}")
+    return 0
+
+
 def cmd_validate(args) -> int:
     from phantomgen.phantom import read_phantom
 
@@ -207,6 +215,12 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--pixel-mm", type=float, default=None, help="pitch if the file has none")
     a.add_argument("--out", default=None, help="output folder (default: IMAGE_analysis)")
     a.set_defaults(func=cmd_analyze)
+
+    t = sub.add_parser("ct", help="simulated breast CT of a subject with a label volume")
+    t.add_argument("subject", help="subject folder (phantom.json + labels.nrrd)")
+    t.add_argument("--out", required=True, help="output volume (.nrrd, .nii, .nii.gz, .mha)")
+    t.add_argument("--seed", type=int, default=0, help="noise seed")
+    t.set_defaults(func=cmd_ct)
 
     v = sub.add_parser("validate", help="check a phantom folder")
     v.add_argument("phantom")

@@ -256,6 +256,9 @@ def nrrd_bytes(volume: LabelVolume) -> bytes:
     NRRD axes run fastest first, so the axes are (x, y, z) with the array's C order
     (z, y, x) as data order.  pynrrd's writer stamps the current time into the
     header, hence this small writer; files read back with pynrrd, 3D Slicer, ITK.
+    The phantom frame is written as the NRRD/ITK "left-posterior-superior" space with
+    identity directions, as :func:`phantomgen.ctvolume.write_ct` writes a simulated CT, so
+    the labels and the CT overlay in any viewer.
     """
     import gzip
 
@@ -267,7 +270,7 @@ def nrrd_bytes(volume: LabelVolume) -> bytes:
         "# phantomgen label volume\n"
         "type: uint8\n"
         "dimension: 3\n"
-        "space: right-anterior-superior\n"
+        "space: left-posterior-superior\n"
         f"sizes: {nx} {ny} {nz}\n"
         f"space directions: ({dx!r},0,0) (0,{dy!r},0) (0,0,{dz!r})\n"
         "kinds: domain domain domain\n"

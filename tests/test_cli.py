@@ -118,3 +118,20 @@ def test_synth_writes_a_valid_deterministic_subject(tmp_path, capsys):
         assert f.read_bytes() == (tmp_path / "b" / f.name).read_bytes(), f.name
     assert main(["synth", "--seed", "1", "--volume", "5", "--out", str(tmp_path / "c")]) == 2
     assert "volume_ml" in capsys.readouterr().err
+
+
+def test_ct_simulates_a_subject_and_rejects_one_without_labels(tmp_path, nested_phantom, capsys):
+    from phantomgen.ctvolume import read_ct
+
+    subject = tmp_path / "subject"
+    args = ["synth", "--seed", "2", "--voxel", "2", "--volume", "150", "--glandular", "0.2"]
+    assert main([*args, "--out", str(subject)]) == 0
+    assert main(["ct", str(subject), "--out", str(tmp_path / "ct.nrrd"), "--seed", "3"]) == 0
+    ct = read_ct(tmp_path / "ct.nrrd")
+    assert ct.spacing_mm == pytest.approx((0.25, 0.25, 0.5))
+    assert ct.metadata["seed"] == 3
+    air = ct.values[0, 0, -1]
+    assert 8800 < air < 9200  # the seed's scale: air ~9000, adipose ~9858
+    write_phantom(nested_phantom, tmp_path / "nolabels")
+    assert main(["ct", str(tmp_path / "nolabels"), "--out", str(tmp_path / "x.nrrd")]) == 2
+    assert "label volume" in capsys.readouterr().err
