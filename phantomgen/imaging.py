@@ -16,9 +16,11 @@ support at the lowest point):
 
 Exposure: a given mAs, or an automatic-exposure rule (see :func:`aec_mas`).
 The entrance air kerma on the central axis at the breast's upper surface is
-reported.  Mean glandular dose is not computed yet (it needs normalized
-glandular dose tables that are not in the project yet) and is left out of the
-DICOM header rather than guessed.
+reported, and the mean glandular dose = spectral DgN × that kerma, with DgN from our own
+Monte Carlo table (:mod:`phantomgen.dosimetry`) for the compressed thickness and the
+breast tissue's glandular fraction by weight.  A DBT sweep's MGD uses the 0° DgN for every
+view (tomosynthesis T-factors are not applied; they lower the dose of a ±25° sweep by a few
+per cent).
 """
 
 from __future__ import annotations
@@ -41,6 +43,7 @@ from .detector import (
     spr_boone2000,
     to_adu,
 )
+from .dosimetry import breast_glandular_fraction_by_weight, load_dgn_table, spectral_dgn
 from .geometry import View, breast_views
 from .materials import contract_path_lengths, delta_mu_table, phantom_material_pairs
 from .phantom import SurfacePhantom
@@ -61,11 +64,12 @@ class ExposureSettings:
         its views).  ``None``: automatic exposure (:func:`aec_mas`).
     aec_detector_kerma_ugy : float
         AEC target: the mean signal over the full-thickness region equals that of
-        an unattenuated beam giving this air kerma at the detector.  The default,
-        250 µGy, is our calibration, not a vendor's AEC table: it gives the default
-        50 mm breast an entrance air kerma of 5.2 mGy (W/Rh 28 kVp), i.e. a mean
-        glandular dose of ~1.5 mGy with a typical conversion factor of ~0.3, as in
-        screening; replace it with a sourced AEC rule.
+        an unattenuated beam giving this air kerma at the detector (a constant-signal
+        AEC: the mAs follows thickness and density).  The default, 250 µGy, is our
+        calibration, not a vendor's AEC table: the default 50 mm breast (21 % glandular
+        by weight) gets an entrance air kerma of 5.2 mGy at W/Rh 28 kVp and a mean
+        glandular dose of 1.6 mGy (docs/imaging.md compares this with published
+        clinical doses).
     dbt_dose_factor : float
         A DBT sweep's total mAs relative to the DM AEC mAs.
     scatter : bool
@@ -193,6 +197,34 @@ def aec_mas(
     return target_kerma_ugy * unattenuated_e_per_ugy / per_mas
 
 
+def glandular_dose(
+    phantom: SurfacePhantom, spectrum: Spectrum, thickness_mm: float, entrance_air_kerma_mgy: float
+) -> dict:
+    """Mean glandular dose of an exposure, with what it was computed from (JSON-able).
+
+    MGD = DgN(spectrum, thickness, glandular fraction by weight) × entrance air kerma.  Outside
+    the DgN table (thickness 20–110 mm) the dose is ``None`` and ``note`` says why; the images
+    are still made.
+    """
+    g = breast_glandular_fraction_by_weight(phantom)
+    table = load_dgn_table()
+    record = {
+        "glandular_fraction_by_weight": g,
+        "dgn_table": "phantomgen/data/dgn_table.npz (own Monte Carlo, docs/dosimetry.md)",
+        "dgn_mgy_per_mgy": None,
+        "mean_glandular_dose_mgy": None,
+        "note": "",
+    }
+    try:
+        dgn = spectral_dgn(spectrum.energies_kev, spectrum.fluence, thickness_mm, g, table)
+    except ValueError as exc:
+        record["note"] = f"no MGD: {exc}"
+        return record
+    record["dgn_mgy_per_mgy"] = dgn
+    record["mean_glandular_dose_mgy"] = dgn * entrance_air_kerma_mgy
+    return record
+
+
 def presentation_image(raw_e: np.ndarray, flat_e, breast: np.ndarray) -> np.ndarray:
     """Log, sigmoid characteristic curve, attenuation bright; (rows, cols) uint16 (12 bits).
 
@@ -315,6 +347,8 @@ def simulate(
         report(f"{mode} views", k + 1, len(views))
 
     entrance_distance = geometry.source_to_detector_mm - geometry.breast_support_gap_mm - thickness
+    esak_mgy = spectrum.air_kerma_ugy_per_mas(entrance_distance) * total_mas / 1000.0
+    dose = glandular_dose(phantom, spectrum, thickness, esak_mgy)
     record = {
         "mode": mode,
         "system": system.name,
@@ -327,10 +361,9 @@ def simulate(
         "total_mas": total_mas,
         "mas_per_view": mas_view,
         "aec": settings.mas is None,
-        "entrance_air_kerma_mgy": spectrum.air_kerma_ugy_per_mas(entrance_distance)
-        * total_mas
-        / 1000.0,
-        "mean_glandular_dose_mgy": None,
+        "entrance_air_kerma_mgy": esak_mgy,
+        "mean_glandular_dose_mgy": dose["mean_glandular_dose_mgy"],
+        "dosimetry": dose,
         "saturated_breast_fraction": max(v.info["saturated_breast_fraction"] for v in out),
         "spr": spr,
         "grid": asdict(grid) if grid else None,
@@ -393,6 +426,9 @@ def write_images(
             manufacturer=system.manufacturer,
             model=system.model,
             entrance_dose_mgy=record["entrance_air_kerma_mgy"] / len(views),
+            organ_dose_mgy=None
+            if record.get("mean_glandular_dose_mgy") is None
+            else record["mean_glandular_dose_mgy"] / len(views),
             angle_deg=v.info["angle_deg"],
             subject_id=subject_id,
             provenance={"seed": record["settings"]["seed"], **(provenance or {})},

@@ -5,6 +5,7 @@ import pytest
 import trimesh
 
 from phantomgen.detector import DetectorModel, absorption_efficiency
+from phantomgen.dosimetry import spectral_dgn
 from phantomgen.geometry import SystemGeometry
 from phantomgen.imaging import ExposureSettings, beam_spectrum, simulate, write_images
 from phantomgen.materials import linear_attenuation_per_mm
@@ -63,6 +64,15 @@ def test_uniform_slab_matches_analytic_polyenergetic_signal():
     )
     assert view.mean_e[r, c] == pytest.approx(expected, rel=1e-6)  # blur: a flat region
     assert record["total_mas"] == 50.0 and not record["aec"]
+    # Entrance air kerma at the top surface and MGD = DgN(spectrum, 40 mm, 0 %) × kerma.
+    g = COARSE.geometry
+    top = g.source_to_detector_mm - g.breast_support_gap_mm - 40.0
+    esak = spectrum.air_kerma_ugy_per_mas(top) * 50.0 / 1000.0
+    assert record["entrance_air_kerma_mgy"] == pytest.approx(esak, rel=1e-12)
+    dgn = spectral_dgn(e, spectrum.fluence, 40.0, 0.0)
+    assert record["dosimetry"]["glandular_fraction_by_weight"] == 0.0
+    assert record["mean_glandular_dose_mgy"] == pytest.approx(dgn * esak, rel=1e-12)
+    assert 0.2 < record["dosimetry"]["dgn_mgy_per_mgy"] < 0.6
 
 
 def COARSE_GRID_TRANSMISSION():
@@ -100,9 +110,20 @@ def test_dbt_sweep_writes_a_dicom_series(tmp_path):
     ds = pydicom.dcmread(tmp_path / "dbt/proj_02_for_processing.dcm")
     assert float(ds.PositionerPrimaryAngle) == pytest.approx(15.0)
     assert float(ds.BodyPartThickness) == pytest.approx(40.0)
+    per_view = record["mean_glandular_dose_mgy"] / 3
+    assert float(ds.OrganDose) == pytest.approx(per_view / 100.0, rel=1e-6)  # DICOM: dGy
+    assert float(ds.EntranceDoseInmGy) == pytest.approx(record["entrance_air_kerma_mgy"] / 3)
     np.testing.assert_array_equal(ds.pixel_array, views[2].raw_adu)
     with pytest.raises(ValueError, match="mode"):
         simulate(phantom, COARSE, "ct")
+
+
+def test_mgd_outside_the_dgn_table_is_none_with_a_reason():
+    record = simulate(
+        slab(15.0), COARSE, "dm", ExposureSettings(mas=10.0, noise=False, scatter=False)
+    )[1]
+    assert record["mean_glandular_dose_mgy"] is None
+    assert "thickness" in record["dosimetry"]["note"]
 
 
 def test_aec_image_does_not_saturate_at_any_pitch():
