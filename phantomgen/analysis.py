@@ -33,6 +33,16 @@ from ._io import atomic_write_json
 #: DC / ROI-size region and below the quantum-noise / MTF-dominated high end (docs/analysis.md).
 DEFAULT_BAND_CYC_PER_MM = (0.1, 1.0)
 
+#: The anatomical band ends where the ROI-averaged spectrum falls to this multiple of the
+#: quantum-noise floor (anatomical power = noise power), as Chen et al. (Med. Phys.
+#: 39:1435, 2012) fit β only over "a specific frequency range corresponding to anatomical
+#: noise"; noisy low-dose views (DBT projections) otherwise flatten β towards 0.
+NOISE_FLOOR_RATIO = 2.0
+
+#: The noise floor is the median ROI-averaged power between these fractions of the Nyquist
+#: frequency, where anatomical power has fallen orders of magnitude below the noise.
+NOISE_FLOOR_BAND = (0.6, 0.95)
+
 #: The lowest fitted frequency is at least this many fundamentals 1 / (size · pixel) of the ROI:
 #: the Hamming window's main lobe smears the lowest rings into DC.
 MIN_FUNDAMENTALS = 3.0
@@ -427,6 +437,52 @@ def breast_mask_from_image(image: np.ndarray, chest_wall: str = "left") -> np.nd
     return labels == labels[seed_rc]
 
 
+def noise_limited_f_max(
+    f: np.ndarray,
+    P: np.ndarray,
+    pixel_mm: float,
+    f_min: float,
+    ratio: float = NOISE_FLOOR_RATIO,
+) -> tuple[float, float]:
+    """Upper edge of the anatomical band: where ``P`` falls to ``ratio`` × the noise floor.
+
+    The floor is the median of ``P`` over :data:`NOISE_FLOOR_BAND` of the Nyquist frequency
+    (quantum noise is close to white there; anatomy, falling as ``f^-3``, is negligible).  The
+    edge is the first ring above ``f_min`` with ``P < ratio · floor``, or the Nyquist
+    frequency if ``P`` never gets there.
+
+    Parameters
+    ----------
+    f : (m,) float
+        Ring frequencies, cycles/mm, increasing.
+    P : (m,) float
+        ROI-averaged power.
+    pixel_mm : float
+    f_min : float
+        Lower edge of the fit band, cycles/mm.
+    ratio : float
+        ``> 1``.
+
+    Returns
+    -------
+    f_edge : float
+        cycles/mm.
+    floor : float
+        The noise floor, ``P`` units.
+    """
+    if not ratio > 1.0:
+        raise ValueError(f"noise floor ratio must be > 1, got {ratio}")
+    f = np.asarray(f, dtype=np.float64)
+    P = np.asarray(P, dtype=np.float64)
+    nyquist = 0.5 / pixel_mm
+    top = (f >= NOISE_FLOOR_BAND[0] * nyquist) & (f <= NOISE_FLOOR_BAND[1] * nyquist)
+    if not top.any():
+        raise ValueError("the spectrum has no rings near the Nyquist frequency to estimate noise")
+    floor = float(np.median(P[top]))
+    below = np.nonzero((f > f_min) & (P < ratio * floor))[0]
+    return (float(f[below[0]]) if below.size else nyquist), floor
+
+
 # --- the whole analysis -------------------------------------------------------------------------
 
 
@@ -450,6 +506,9 @@ class AnalysisResult:
         ROI-averaged spectrum, unit² · mm².
     fit_band : (float, float)
         Band actually fitted, cycles/mm.
+    noise_floor : float or None
+        Quantum-noise floor of the ROI-averaged spectrum (``None`` when the band was not
+        noise-limited), ``power`` units.
     beta_mean_spectrum, K_mean_spectrum, r2_mean_spectrum : float
         Fit of the ROI-averaged spectrum (the line drawn by :func:`plot_analysis`).
     pixel_mm : float
@@ -468,6 +527,7 @@ class AnalysisResult:
     frequencies: np.ndarray
     power: np.ndarray
     fit_band: tuple[float, float]
+    noise_floor: float | None
     beta_mean_spectrum: float
     K_mean_spectrum: float
     r2_mean_spectrum: float
@@ -487,6 +547,7 @@ class AnalysisResult:
             "roi_size_px": self.roi_size,
             "pixel_mm": self.pixel_mm,
             "fit_band_cyc_per_mm": list(self.fit_band),
+            "noise_floor": self.noise_floor,
             "beta_mean_spectrum": self.beta_mean_spectrum,
             "K_mean_spectrum": self.K_mean_spectrum,
             "r2_mean_spectrum": self.r2_mean_spectrum,
@@ -517,9 +578,10 @@ def analyze(
     nipple_rc: tuple[float, float] | None = None,
     n_rois: int = 10,
     roi_size: int = 150,
-    margin_mm: float = 3.0,
+    margin_mm: float = 10.0,
     f_min: float = DEFAULT_BAND_CYC_PER_MM[0],
     f_max: float = DEFAULT_BAND_CYC_PER_MM[1],
+    noise_limited: bool = True,
     pad_to: int | None = None,
     window: bool = True,
     detrend: str = "mean",
@@ -541,11 +603,19 @@ def analyze(
     n_rois, roi_size : int
         Ten 150 × 150 ROIs as in the seed.
     margin_mm : float
-        Distance kept from the skin line, mm.
+        Distance kept from the skin line, mm.  The default, 10 mm, keeps the ROIs off the
+        projected skin band: a skin layer ``s`` thick on a surface of radius ``R`` is seen
+        tangentially over ``≈ sqrt(2 R s)`` (≈ 9 mm for s = 1.5 mm, R = 25 mm at 50 mm
+        compression), and that bright band's sharp inner edge would add ``f^-3`` edge power
+        unrelated to the parenchyma (docs/analysis.md).
     f_min, f_max : float
         Fit band, cycles/mm; ``f_min`` is raised to ``MIN_FUNDAMENTALS / (roi_size · pixel_mm)``
         and ``f_max`` lowered to the Nyquist frequency where needed (``fit_band`` reports the
         band used).
+    noise_limited : bool
+        Also lower ``f_max`` to where the ROI-averaged spectrum falls to
+        :data:`NOISE_FLOOR_RATIO` × its quantum-noise floor (:func:`noise_limited_f_max`), so
+        the fit covers the anatomical band only; at least a factor 2 in frequency must remain.
     pad_to, window, detrend
         See :func:`radial_power_spectrum`.
     chest_wall : {"left", "right"}
@@ -587,8 +657,18 @@ def analyze(
             f"empty fit band: [{f_min:g}, {f_max:g}] cycles/mm limited to [{lo:.3g}, {hi:.3g}] "
             f"by the ROI ({roi_size} px × {pixel_mm:g} mm) and the Nyquist frequency"
         )
-    fits = np.array([fit_power_law(f, pi, lo, hi) for pi in p])  # (n, 3): β, K, r²
     mean_p = p.mean(axis=0)
+    floor = None
+    if noise_limited:
+        edge, floor = noise_limited_f_max(f, mean_p, pixel_mm, lo)
+        if edge < 2.0 * lo:
+            raise ValueError(
+                f"the image is noise-dominated: its spectrum reaches {NOISE_FLOOR_RATIO:g} × the "
+                f"noise floor at {edge:.3g} cycles/mm, less than twice the lowest fitted "
+                f"frequency {lo:.3g}; use larger ROIs, a higher dose, or noise_limited=False"
+            )
+        hi = min(hi, edge)
+    fits = np.array([fit_power_law(f, pi, lo, hi) for pi in p])  # (n, 3): β, K, r²
     b_m, k_m, r2_m = fit_power_law(f, mean_p, lo, hi)
     roi_beta = fits[:, 0]
     roi_fd = fractal_dimension(roi_beta)
@@ -605,6 +685,7 @@ def analyze(
         frequencies=_frozen(f),
         power=_frozen(mean_p),
         fit_band=(lo, hi),
+        noise_floor=floor,
         beta_mean_spectrum=b_m,
         K_mean_spectrum=k_m,
         r2_mean_spectrum=r2_m,
@@ -616,6 +697,7 @@ def analyze(
             "margin_mm": float(margin_mm),
             "f_min": float(f_min),
             "f_max": float(f_max),
+            "noise_limited": bool(noise_limited),
             "pad_to": pad_to,
             "window": bool(window),
             "detrend": detrend,

@@ -15,6 +15,7 @@ from phantomgen.analysis import (
     fractal_dimension,
     load_image,
     nipple_position,
+    noise_limited_f_max,
     power_law_texture,
     radial_average,
     radial_hamming_window,
@@ -122,9 +123,41 @@ def test_recovers_beta_of_power_law_texture(textures, beta):
 
 
 def test_white_noise_gives_beta_zero(textures):
-    r = analyze(textures[0.0], PX, breast_mask=np.ones((1024, 1024), bool))
+    mask = np.ones((1024, 1024), bool)
+    r = analyze(textures[0.0], PX, breast_mask=mask, noise_limited=False)
     assert r.beta == pytest.approx(0.0, abs=0.1)
     assert r.beta_mean_spectrum == pytest.approx(0.0, abs=0.1)
+    with pytest.raises(ValueError, match="noise-dominated"):
+        analyze(textures[0.0], PX, breast_mask=mask)
+
+
+def test_noise_limited_band_edge_on_an_analytic_spectrum():
+    # P = f^-3 + c: anatomy equals noise at f = c^(-1/3), where P = 2 c.
+    f = np.linspace(0.01, 0.5 / 0.1, 2000)
+    c = 0.5**-3  # crossing at 0.5 cycles/mm
+    edge, floor = noise_limited_f_max(f, f**-3 + c, 0.1, f_min=0.1)
+    assert floor == pytest.approx(c, rel=5e-3)  # the top band still holds a little f^-3
+    assert edge == pytest.approx(0.5, rel=5e-3)
+    # Without noise the "floor" is the f^-3 tail itself: the edge stays above half the Nyquist
+    # frequency (5 cycles/mm), far above the 1 cycle/mm default f_max.
+    free_edge, _ = noise_limited_f_max(f, f**-3, 0.1, f_min=0.1)
+    assert free_edge > 2.5
+
+
+def test_noise_limited_fit_recovers_beta_under_white_noise():
+    img = power_law_texture((600, 600), 3.0, 0.17, seed=3)
+    rng = np.random.default_rng(4)
+    noisy = img + rng.normal(0.0, 0.35 * img.std(), img.shape)
+    mask = np.ones(img.shape, bool)
+    clean = analyze(img, 0.17, breast_mask=mask, n_rois=6, noise_limited=False)
+    cut = analyze(noisy, 0.17, breast_mask=mask, n_rois=6)
+    full = analyze(noisy, 0.17, breast_mask=mask, n_rois=6, noise_limited=False)
+    assert cut.fit_band[1] < 1.0 and cut.noise_floor > 0
+    # Noise flattens the fit; cutting the band at anatomy = noise removes part of the bias (the
+    # rings just below the edge still hold up to as much noise as anatomy).
+    bias_cut = clean.beta_mean_spectrum - cut.beta_mean_spectrum
+    bias_full = clean.beta_mean_spectrum - full.beta_mean_spectrum
+    assert 0.0 < bias_cut < bias_full - 0.1 and bias_full > 0.5
 
 
 def test_fractal_dimension_formula():
@@ -136,7 +169,8 @@ def test_fractal_dimension_formula():
 
 def test_fit_band_is_limited_by_roi_and_nyquist():
     img = power_law_texture((400, 400), 3.0, 0.085, seed=0)
-    r = analyze(img, 0.085, breast_mask=np.ones(img.shape, bool), n_rois=2, f_max=50.0)
+    mask = np.ones(img.shape, bool)
+    r = analyze(img, 0.085, breast_mask=mask, n_rois=2, f_max=50.0, noise_limited=False)
     assert r.fit_band[0] == pytest.approx(3.0 / (150 * 0.085))
     assert r.fit_band[1] == pytest.approx(0.5 / 0.085)
 
