@@ -146,6 +146,28 @@ def cmd_ct(args) -> int:
     return 0
 
 
+def cmd_segment(args) -> int:
+    from phantomgen.segment import segment_file
+
+    record = segment_file(
+        args.ct,
+        args.out,
+        truth=args.truth,
+        progress=_progress_bar(),
+        **({"slice_axis": args.slice_axis} if args.slice_axis is not None else {}),
+    )
+    scores = record.get("evaluation")
+    summary = ""
+    if scores:
+        d, gf = scores["dice"], scores["glandular_fraction"]
+        summary = (
+            f": Dice breast {d['breast']:.3f}, skin {d['skin']:.3f}, FGT {d['fgt']:.3f}; "
+            f"glandular fraction {gf['true']:.3f} true, {gf['found']:.3f} found"
+        )
+    print(f"wrote {args.out}{summary}")
+    return 0
+
+
 def cmd_validate(args) -> int:
     from phantomgen.phantom import read_phantom
 
@@ -221,6 +243,13 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--out", required=True, help="output volume (.nrrd, .nii, .nii.gz, .mha)")
     t.add_argument("--seed", type=int, default=0, help="noise seed")
     t.set_defaults(func=cmd_ct)
+
+    g = sub.add_parser("segment", help="segment a breast CT into a subject (the seed's pipeline)")
+    g.add_argument("ct", help="CT volume: DICOM series folder, .nrrd, .nii(.gz), .mha")
+    g.add_argument("--out", required=True, help="output subject folder")
+    g.add_argument("--truth", default=None, help="subject folder with true labels (scores)")
+    g.add_argument("--slice-axis", type=int, default=None, help="array axis of the coronal slices")
+    g.set_defaults(func=cmd_segment)
 
     v = sub.add_parser("validate", help="check a phantom folder")
     v.add_argument("phantom")

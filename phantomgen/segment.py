@@ -89,6 +89,7 @@ __all__ = [
     "fill_isolated",
     "ladder_fill",
     "local_std",
+    "otsu_threshold",
     "remove_small_islands",
     "scatter_correction",
     "segment_file",
@@ -125,9 +126,7 @@ def _inplane_structure(connectivity: int = 2) -> np.ndarray:
 
 def _plane_factor(spacing_plane, seed_plane) -> float:
     """Mean ratio of our in-plane pixel to the seed's (the scale rule's ``f``)."""
-    return math.sqrt(
-        (spacing_plane[0] / seed_plane[0]) * (spacing_plane[1] / seed_plane[1])
-    )
+    return math.sqrt((spacing_plane[0] / seed_plane[0]) * (spacing_plane[1] / seed_plane[1]))
 
 
 def scale_length(n_px: float, spacing_plane, seed_plane=SEED_SPACING_MM[:2]) -> float:
@@ -172,10 +171,10 @@ def disk_sum(a: np.ndarray, radius_px: float, chunk: int = 16) -> np.ndarray:
         p[:, 0, :] = 0.0  # the leading zero of the cumulative sum
         c = np.cumsum(p, axis=1)
         acc = np.zeros(blk.shape, dtype=np.float64)
-        j = np.arange(n1) + m + 1
-        for du, w in rows:
-            run = c[m + du : m + du + n0, j + w, :] - c[m + du : m + du + n0, j - w - 1, :]
-            acc += run
+        for du, w in rows:  # the disk's rows
+            rs = slice(m + du, m + du + n0)
+            acc += c[rs, m + 1 + w : m + 1 + w + n1, :]
+            acc -= c[rs, m - w : m - w + n1, :]
         out[:, :, s0 : s0 + chunk] = acc
     return out
 
@@ -241,8 +240,11 @@ class SegmentParams:
     scatter : bool
         Apply :func:`scatter_correction`.
     scatter_margin_px : float
-        Ring samples closer than this to the breast edge are skipped (ours: 8, the
-        skin and its blur).
+        Ring samples closer than this to the air are skipped (ours: 8, the skin and
+        its blur).
+    scatter_quantile : float
+        Ring statistic; 0 is the seed's minimum, ours 0.02 (see
+        :func:`scatter_correction`).
     skin_std_radius_px, skin_std_threshold, skin_dilation_px : float
         Local-std disk radius, normalised cut-off and dilation disk (seed: 6, 0.1, 6).
     skin_rim_px : float
@@ -294,12 +296,13 @@ class SegmentParams:
     breast_opening_px: float = 20.0
     scatter: bool = True
     scatter_margin_px: float = 8.0
+    scatter_quantile: float = 0.02
     skin_std_radius_px: float = 6.0
     skin_std_threshold: float = 0.1
     skin_dilation_px: float = 6.0
     skin_rim_px: float = 2.0
     threshold_rule: str = "adipose_mode"
-    threshold_k: float = 2.0
+    threshold_k: float = 4.0
     moving_average: int = 7
     keep_first: int = 60
     poly_degree: int = 2
@@ -539,8 +542,6 @@ def breast_mask(
     ValueError
         No value at or above ``prethreshold``, a constant volume, or no breast left.
     """
-    from skimage.filters import threshold_otsu
-
     v = np.asarray(values)
     cand = v >= prethreshold
     n_c = int(cand.sum())
@@ -557,7 +558,7 @@ def breast_mask(
             f"the CT volume is constant above the pre-threshold (all {float(sample[0]):g}); "
             f"there is no air/tissue contrast to find a breast in"
         )
-    t = float(threshold_otsu(sample))
+    t = otsu_threshold(sample)
     sp = tuple(float(s) for s in np.asarray(spacing_mm)[_plane_axes(slice_axis)])
     m = _last(cand & (v > t), slice_axis).copy()
     st = _inplane_structure(1)
@@ -581,6 +582,27 @@ def breast_mask(
     return np.moveaxis(m, 2, slice_axis), t
 
 
+def otsu_threshold(x: np.ndarray, nbins: int = 1024) -> float:
+    """Otsu's threshold (MATLAB ``graythresh``) at the centre of the maximising plateau.
+
+    With two well separated peaks every threshold in the empty gap between them
+    maximises the between-class variance; ``skimage.filters.threshold_otsu``
+    returns the first (just above the lower peak), we return the middle of the
+    maximising range.
+    """
+    x = np.asarray(x, dtype=np.float64).ravel()
+    hist, edges = np.histogram(x, bins=nbins)
+    w = hist.astype(np.float64)
+    c = 0.5 * (edges[:-1] + edges[1:])
+    w0 = np.cumsum(w)[:-1]
+    w1 = w.sum() - w0
+    m0 = np.cumsum(w * c)[:-1] / np.maximum(w0, 1)
+    m1 = ((w * c).sum() - np.cumsum(w * c)[:-1]) / np.maximum(w1, 1)
+    between = w0 * w1 * (m0 - m1) ** 2
+    best = np.flatnonzero(between >= between.max() * (1 - 1e-9))
+    return float(0.5 * (edges[best[0] + 1] + edges[best[-1] + 1]))
+
+
 def _plane_axes(slice_axis: int) -> list[int]:
     return [a for a in range(3) if a != slice_axis]
 
@@ -599,7 +621,7 @@ def local_std(values: np.ndarray, radius_px: float, *, slice_axis: int = 2) -> n
     (n0, n1, n2) float32, CT units.
     """
     v = _last(values, slice_axis)
-    c = float(np.median(v[:: 7, :: 7, :: 3]))
+    c = float(np.median(v[::7, ::7, ::3]))
     x = v.astype(np.float64) - c
     n = _disk_count(radius_px)
     s1 = disk_sum(x, radius_px)
@@ -690,6 +712,9 @@ def scatter_correction(
     bin_px: float = 1.0,
     margin_px: float = 8.0,
     degree: int = 2,
+    quantile: float = 0.0,
+    robust_iterations: int = 3,
+    depth_mm: np.ndarray | None = None,
 ) -> tuple[np.ndarray, dict]:
     """Post-reconstruction scatter (cupping) correction.
 
@@ -715,6 +740,18 @@ def scatter_correction(
     bin_px, margin_px : float
         Seed pixels.
     degree : int
+    quantile : float
+        Ring statistic: 0 is the seed's minimum; ``q > 0`` the ``q`` quantile
+        (ours: the minimum of a ring drops with the ring's pixel count, about
+        ``σ sqrt(2 ln n)``, which tilts the fit; a low quantile does not).
+    robust_iterations : int
+        Ours: the per-slice fits are refitted this many times without the rings
+        more than 2 MADs above the fit (rings of a dense centre hold no adipose,
+        their statistic is FGT; the fit follows the lower envelope).  0: plain
+        least squares.
+    depth_mm : (n0, n1, n2) float, optional
+        Distance of each breast voxel to the air (for the margin); default the
+        in-plane distance to the mask edge.
 
     Returns
     -------
@@ -742,27 +779,35 @@ def scatter_correction(
     ).astype(np.float32)
     seed_pix = math.sqrt(SEED_SPACING_MM[0] * SEED_SPACING_MM[1])
     bin_mm = bin_px * seed_pix
-    edge_d = _inplane_edt(b, sp)
+    edge_d = _inplane_edt(b, sp) if depth_mm is None else _last(depth_mm, slice_axis)
     ok = b & (edge_d > margin_px * seed_pix)
     nb = int(np.ceil(float(r[ok].max()) / bin_mm)) + 1 if ok.any() else 1
-    key = np.where(ok, _slice_index(v.shape) * nb + (r / bin_mm).astype(np.int64), -1)
-    keys = key[ok]
-    uniq, counts = np.unique(keys, return_counts=True)
-    mins = np.asarray(ndimage.minimum(v, labels=key + 1, index=uniq + 1), dtype=np.float64)
+    keys = (_slice_index(v.shape)[ok] * nb + (r[ok] / bin_mm).astype(np.int64)).astype(np.int64)
+    uniq, mins, counts = group_quantile(keys, v[ok], quantile)
     s_of = uniq // nb
     r_of = (uniq % nb + 0.5) * bin_mm
     # per-slice weighted least squares, all slices at once (normal equations)
     pw = np.arange(degree + 1)
     a = r_of[:, None] ** pw[None, :]
-    ata = np.zeros((ns, degree + 1, degree + 1))
-    aty = np.zeros((ns, degree + 1))
-    np.add.at(ata, s_of, counts[:, None, None] * a[:, :, None] * a[:, None, :])
-    np.add.at(aty, s_of, counts[:, None] * a * mins[:, None])
     nbins = np.bincount(s_of, minlength=ns)
     fitted = nbins > degree + 2
     coef = np.full((ns, degree + 1), np.nan)
-    if fitted.any():
-        coef[fitted] = np.linalg.solve(ata[fitted], aty[fitted][:, :, None])[:, :, 0]
+    wts = counts.astype(np.float64)
+    for _ in range(robust_iterations + 1):  # lower-envelope reweighting
+        ata = np.zeros((ns, degree + 1, degree + 1))
+        aty = np.zeros((ns, degree + 1))
+        np.add.at(ata, s_of, wts[:, None, None] * a[:, :, None] * a[:, None, :])
+        np.add.at(aty, s_of, wts[:, None] * a * mins[:, None])
+        ok_s = fitted & (np.linalg.det(ata) > 0)
+        if not ok_s.any():
+            break
+        coef[ok_s] = np.linalg.solve(ata[ok_s], aty[ok_s][:, :, None])[:, :, 0]
+        res = mins - np.einsum("ij,ij->i", a, np.nan_to_num(coef[s_of]))
+        _, mad, _ = group_quantile(s_of, np.abs(res), 0.5)
+        scale = np.zeros(ns)
+        scale[np.unique(s_of)] = 1.4826 * mad
+        wts = counts * (res <= 2.0 * scale[s_of] + 1e-9)
+    fitted &= np.isfinite(coef).all(axis=1)
     rmax = np.zeros(ns)
     np.maximum.at(rmax, s_of, r_of)
     info = {"centre_mm": [[float(a_), float(b_)] for a_, b_ in zip(cu, cv, strict=True)]}
@@ -781,12 +826,44 @@ def scatter_correction(
     info.update(
         coeffs_mm=[float(c) for c in final],
         slice_coeffs=[
-            [float(c) for c in row[::-1]] if f else None for row, f in zip(coef, fitted, strict=True)
+            [float(c) for c in row[::-1]] if f else None
+            for row, f in zip(coef, fitted, strict=True)
         ],
         radius_mm=[float(x) for x in rg[keep]],
         profile=[float(x) for x in prof],
     )
     return np.moveaxis(out, 2, slice_axis), info
+
+
+def group_quantile(keys: np.ndarray, x: np.ndarray, q: float):
+    """The ``q`` quantile of ``x`` in each group of equal ``keys`` (lower order statistic).
+
+    ``q = 0`` is the minimum.  One stable sort by (key, value).
+
+    Returns
+    -------
+    uniq : (g,) int64 group keys, ascending
+    value : (g,) float64
+    count : (g,) int64
+    """
+    keys = np.asarray(keys, dtype=np.int64)
+    x = np.asarray(x, dtype=np.float64)
+    if q <= 0:
+        uniq, inv, counts = np.unique(keys, return_inverse=True, return_counts=True)
+        mins = np.full(uniq.size, np.inf)
+        np.minimum.at(mins, inv, x) if x.size < 200_000 else None
+        if x.size >= 200_000:
+            mins = np.asarray(
+                ndimage.minimum(x, labels=inv + 1, index=np.arange(1, uniq.size + 1)),
+                dtype=np.float64,
+            )
+        return uniq, mins, counts
+    order = np.lexsort((x, keys))
+    ks = keys[order]
+    start = np.flatnonzero(np.r_[True, ks[1:] != ks[:-1]])
+    counts = np.diff(np.r_[start, ks.size])
+    pick = start + np.floor(q * (counts - 1)).astype(np.int64)
+    return ks[start], x[order[pick]], counts
 
 
 # --------------------------------------------------------------------------- 4. histogram
@@ -817,8 +894,10 @@ def threshold_signal(
     the centre become the new bounds, and the centre is recomputed until it no
     longer changes -- the intermeans (isodata) iteration, ``rule="isodata"``,
     computed for all slices at once.  ``rule="adipose_mode"`` (ours): the adipose
-    peak of the slice's histogram (mode of a 1-unit histogram smoothed over 3
-    units) plus ``k_sigma`` times the spread of the values below it (the residual
+    peak of the slice's histogram (the lowest local maximum, of at least 10 % of
+    the highest, of a 1-unit histogram smoothed over 3 units; capped at the
+    breast-wide adipose peak plus one sigma, because in dense slices adipose
+    forms no peak of its own) plus ``k_sigma`` times the spread of the values below it (the residual
     noise), a threshold tied to the adipose level rather than to the balance of
     tissue.  Either raw signal is then smoothed as the seed does: a
     ``moving_average``-point moving average, a ``degree`` polynomial fitted to it,
@@ -836,7 +915,8 @@ def threshold_signal(
     moving_average, degree, keep_first : int
         Slice counts already scaled to the data.
     min_voxels : int
-        Slices with fewer region voxels have no raw value (interpolated).
+        Slices with fewer region voxels, or under 2 % of the largest slice's, have no
+        raw value (interpolated from their neighbours, left out of the fit).
 
     Returns
     -------
@@ -850,7 +930,7 @@ def threshold_signal(
     s = np.broadcast_to(np.arange(ns)[None, None, :], v.shape)[m]
     x = v[m].astype(np.float64)
     n = np.bincount(s, minlength=ns).astype(np.float64)
-    valid = n >= min_voxels
+    valid = n >= max(min_voxels, 0.02 * n.max())
     if not valid.any():
         raise ValueError(
             "no slice has enough breast voxels for the histogram classifier "
@@ -880,7 +960,20 @@ def threshold_signal(
         bi = np.clip(np.floor(x - lo).astype(np.int64), 0, nbin - 1)
         hist = np.bincount(s * nbin + bi, minlength=ns * nbin).reshape(ns, nbin).astype(float)
         hist = ndimage.gaussian_filter1d(hist, 3.0, axis=1, mode="constant")
-        mode = lo + np.argmax(hist, axis=1) + 0.5
+        # the lowest local maximum holding >= 10 % of the slice's highest: the adipose
+        # peak, also where FGT outnumbers adipose (dense breasts)
+        peak = (hist >= np.roll(hist, 1, axis=1)) & (hist > np.roll(hist, -1, axis=1))
+        peak &= hist >= 0.1 * hist.max(axis=1, keepdims=True)
+        peak[:, 0] = peak[:, 0] | ~peak.any(axis=1)
+        mode = lo + np.argmax(peak, axis=1) + 0.5
+        # the breast-wide adipose peak caps each slice's: in a dense slice the adipose
+        # voxels form no peak of their own (they sit on the FGT's lower flank)
+        hg = ndimage.gaussian_filter1d(hist.sum(axis=0), 3.0, mode="constant")
+        pg = (hg >= np.roll(hg, 1)) & (hg > np.roll(hg, -1)) & (hg >= 0.1 * hg.max())
+        mode_g = lo + (int(np.argmax(pg)) if pg.any() else int(np.argmax(hg))) + 0.5
+        below = x < mode_g
+        sig_g = math.sqrt(float(np.mean((x[below] - mode_g) ** 2))) if below.any() else 0.0
+        mode = np.minimum(mode, mode_g + sig_g)
         dev = x - mode[s]
         left = dev < 0
         nl = np.bincount(s[left], minlength=ns)
@@ -979,9 +1072,7 @@ def _bridge_lut() -> np.ndarray:
     they are 8-adjacent to each other (without the centre).
     """
     lut = np.zeros(256, dtype=bool)
-    adj = [
-        [max(abs(a[0] - b[0]), abs(a[1] - b[1])) == 1 for b in _RING] for a in _RING
-    ]
+    adj = [[max(abs(a[0] - b[0]), abs(a[1] - b[1])) == 1 for b in _RING] for a in _RING]
     for code in range(256):
         on = [k for k in range(8) if code >> k & 1]
         seen, groups = set(), 0
@@ -1120,8 +1211,9 @@ def ellipsoidal_connection(
     orientation the line between them becomes FGT (``imclose`` with a line of 20
     at that angle).  Ours, vectorised over all candidates of all slices: from each
     end of the candidate's major axis a ray of ``line_px`` pixels is cast outward
-    along the major axis (sampled every half pixel); if it meets a pixel of
-    another island, the ray's pixels up to it are set.  Parameters in pixels of
+    along the major axis (sampled every half pixel from one pixel inside the end
+    of the equivalent ellipse, ``major / 2`` from the centroid); if it meets a
+    pixel of another island, the ray's pixels up to it are set.  Parameters in pixels of
     the data (already scaled).
 
     Returns
@@ -1143,7 +1235,7 @@ def ellipsoidal_connection(
     if cand.size:
         d = sh["direction"][cand]  # (c, 2)
         half = 0.5 * sh["major"][cand]
-        t = np.arange(1, int(2 * line_px) + 1) * 0.5  # (t,) beyond the end, pixels
+        t = np.arange(-2, int(2 * line_px) + 1) * 0.5  # (t,) from 1 px inside the end, pixels
         joined = 0
         for sign in (1.0, -1.0):  # the two ends of each candidate
             dd = sign * d
@@ -1601,9 +1693,7 @@ def segment_volume(
         v0, prethreshold=p.breast_prethreshold, opening_px=0, spacing_mm=sp, slice_axis=2
     )
     sigma = estimate_noise_sigma(v0, rough, slice_axis=2)
-    v = denoise_pde(
-        v0, iterations=n_iter, kappa=p.denoise_kappa, noise_sigma=sigma, spacing_mm=sp
-    )
+    v = denoise_pde(v0, iterations=n_iter, kappa=p.denoise_kappa, noise_sigma=sigma, spacing_mm=sp)
     rec["denoise"] = {
         "iterations": n_iter,
         "noise_sigma_first_last": [float(sigma[0]), float(sigma[-1])],
@@ -1633,6 +1723,7 @@ def segment_volume(
         "flipped_chest_wall_first": flip,
     }
     rec["breast_mask"] = {"otsu_threshold": otsu, "voxels": int(breast.sum())}
+    depth = _depth_3d(breast, sp)
     if keep_steps:
         steps["breast"] = breast
 
@@ -1640,7 +1731,13 @@ def segment_volume(
     step("scatter_correction")
     if p.scatter:
         vc, sc_info = scatter_correction(
-            v, breast, spacing_mm=sp, slice_axis=2, margin_px=p.scatter_margin_px
+            v,
+            breast,
+            spacing_mm=sp,
+            slice_axis=2,
+            margin_px=p.scatter_margin_px,
+            quantile=p.scatter_quantile,
+            depth_mm=depth,
         )
     else:
         vc, sc_info = v, {"coeffs_mm": None}
@@ -1655,7 +1752,6 @@ def segment_volume(
 
     # 4. skin mask
     step("skin_mask")
-    depth = _depth_3d(breast, sp)
     skin_m = skin_mask(
         vc,
         breast,

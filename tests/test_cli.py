@@ -135,3 +135,10 @@ def test_ct_simulates_a_subject_and_rejects_one_without_labels(tmp_path, nested_
     write_phantom(nested_phantom, tmp_path / "nolabels")
     assert main(["ct", str(tmp_path / "nolabels"), "--out", str(tmp_path / "x.nrrd")]) == 2
     assert "label volume" in capsys.readouterr().err
+
+
+def test_segment_missing_ct_exits_2_with_the_path(tmp_path, capsys):
+    missing = tmp_path / "nope.nrrd"
+    assert main(["segment", str(missing), "--out", str(tmp_path / "s")]) == 2
+    err = capsys.readouterr().err
+    assert "phantomgen segment: error" in err and "nope.nrrd" in err

@@ -99,3 +99,17 @@ def test_bad_in_memory_data():
         SurfacePhantom((Surface("a", v, [[0, 1, 2]], "x", parent="b"),))
     with pytest.raises(PhantomFormatError, match="spacing"):
         LabelVolume(np.zeros((2, 2, 2)), (0, 1, 1))
+
+
+def test_atomic_writes_get_ordinary_permissions(tmp_path):
+    import os
+
+    from phantomgen._io import atomic_write_bytes
+
+    mask = os.umask(0o022)
+    try:
+        path = atomic_write_bytes(tmp_path / "a.bin", b"x")
+    finally:
+        os.umask(mask)
+    assert path.read_bytes() == b"x"
+    assert (path.stat().st_mode & 0o777) == 0o644  # not the temporary file's 0600
