@@ -1,0 +1,790 @@
+"""Problem definition, Newton–Raphson with line search and adaptive load stepping.
+
+Units inside the solver: mm, kPa, so forces come out in kPa·mm² = mN; every force in a
+:class:`Result` is converted to N.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .assembly import Pattern
+from .contact import RigidPlane, tributary_areas
+from .element import deformation_gradient, element_kernels, pressure_kernels, reference_gradients
+from .errors import FEMError
+from .linear import make_linear_solver
+from .material import NeoHookean, volumetric_part
+from .mesh import TetMesh
+
+__all__ = ["Problem", "Result", "solve"]
+
+MN_PER_N = 1000.0  # internal force unit kPa·mm² = 1e-3 N
+
+
+def _ro(a, dtype=None):
+    a = np.array(a, dtype=dtype, copy=True)
+    a.flags.writeable = False
+    return a
+
+
+def _ids(ids, n, what):
+    a = np.asarray(ids if ids is not None else [], dtype=np.int64).reshape(-1)
+    if len(a) and (a.min() < 0 or a.max() >= n):
+        bad = a[(a < 0) | (a >= n)]
+        raise FEMError(f"{what}: node ids {bad[:5].tolist()} outside 0..{n - 1}; check the indices")
+    return a
+
+
+@dataclass(frozen=True)
+class Problem:
+    """A boundary-value problem; every load scales with the load factor 0 → 1.
+
+    Parameters
+    ----------
+    mesh : TetMesh
+    materials : {int: NeoHookean}
+        One law per material id used in ``mesh.material``.
+    fixed : (k,) int
+        Nodes held in place (all three components).
+    rollers : sequence of (ids (k,) int, normal (3,))
+        Nodes that may only slide within the plane normal to ``normal`` (n·u = 0).
+    prescribed : (ids (k,) int, displacement (k, 3) mm) or None
+        Nodes moved to ``load * displacement``; a NaN component is left free (so a face can
+        be pushed along z while sliding in x and y).
+    planes : sequence of RigidPlane
+        Frictionless rigid planes (paddles, support plates).
+    gravity : (3,) m/s² or None
+        Body acceleration; force density ρ g with ρ from each material.
+    forces : (ids (k,) int, force (k, 3) N) or None
+        Dead nodal loads.
+    volumetric : {"nodal", "element"}
+        "nodal" (default): volumetric energy on nodally averaged J — locking-free.
+        "element": plain displacement tets, which lock when nearly incompressible (kept for
+        comparison).
+
+    Setup errors are raised here, before any solve: unknown material ids, ids out of range,
+    a node both fixed and prescribed, a body that starts inside a plane, and a fixed or
+    prescribed node that a plane would have to cross (e.g. a chest-wall face taller than the
+    final compressed thickness).
+    """
+
+    mesh: TetMesh
+    materials: Mapping[int, NeoHookean]
+    fixed: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    rollers: Sequence = ()
+    prescribed: tuple | None = None
+    planes: Sequence[RigidPlane] = ()
+    gravity: tuple | None = None
+    forces: tuple | None = None
+    volumetric: str = "nodal"
+
+    def __post_init__(self):
+        mesh = self.mesh
+        if not isinstance(mesh, TetMesh):
+            raise FEMError("mesh must be a fem.TetMesh")
+        n = mesh.n_nodes
+        mats = dict(self.materials)
+        missing = sorted(set(np.unique(mesh.material).tolist()) - set(mats))
+        if missing:
+            raise FEMError(f"no material given for ids {missing}; add them to materials")
+        for k, m in mats.items():
+            if not isinstance(m, NeoHookean):
+                raise FEMError(f"materials[{k}] must be a fem.NeoHookean, got {type(m).__name__}")
+        object.__setattr__(self, "materials", dict(mats))
+        fixed = _ids(self.fixed, n, "fixed")
+        object.__setattr__(self, "fixed", _ro(np.unique(fixed)))
+        rollers = []
+        for i, r in enumerate(self.rollers):
+            ids, nrm = r
+            nrm = np.asarray(nrm, float).reshape(3)
+            if not np.linalg.norm(nrm) > 0:
+                raise FEMError(f"rollers[{i}]: normal must be non-zero")
+            rollers.append((_ro(_ids(ids, n, f"rollers[{i}]")), _ro(nrm / np.linalg.norm(nrm))))
+        object.__setattr__(self, "rollers", tuple(rollers))
+        if self.prescribed is not None:
+            ids, d = self.prescribed
+            ids = _ids(ids, n, "prescribed")
+            d = np.asarray(d, float)
+            if d.shape != (len(ids), 3) or np.isinf(d).any() or np.isnan(d).all(axis=1).any():
+                raise FEMError(
+                    f"prescribed displacement must be ({len(ids)}, 3) mm, finite or NaN (free), "
+                    f"with at least one number per node; got shape {d.shape}"
+                )
+            if len(np.unique(ids)) != len(ids):
+                raise FEMError("prescribed node ids repeat; give each node once")
+            both = np.intersect1d(ids, self.fixed)
+            if len(both):
+                raise FEMError(f"nodes {both[:5].tolist()} are both fixed and prescribed; pick one")
+            object.__setattr__(self, "prescribed", (_ro(ids), _ro(d)))
+        if self.forces is not None:
+            ids, f = self.forces
+            ids = _ids(ids, n, "forces")
+            f = np.asarray(f, float)
+            if f.shape != (len(ids), 3) or not np.isfinite(f).all():
+                raise FEMError(f"forces must be finite ({len(ids)}, 3) N, got {f.shape}")
+            object.__setattr__(self, "forces", (_ro(ids), _ro(f)))
+        if self.gravity is not None:
+            g = np.asarray(self.gravity, float).reshape(-1)
+            if g.shape != (3,) or not np.isfinite(g).all():
+                raise FEMError("gravity must be a finite 3-vector in m/s²")
+            object.__setattr__(self, "gravity", tuple(g))
+        planes = tuple(self.planes)
+        for p in planes:
+            if not isinstance(p, RigidPlane):
+                raise FEMError("planes must be fem.RigidPlane objects")
+        object.__setattr__(self, "planes", planes)
+        if self.volumetric not in ("nodal", "element"):
+            raise FEMError(f"volumetric must be 'nodal' or 'element', got {self.volumetric!r}")
+        self._check_planes()
+
+    def _check_planes(self):
+        X = self.mesh.nodes
+        h = float(np.median(self.mesh.edge_length))
+        tol = 1e-6 * h
+        held = [(self.fixed, np.zeros((len(self.fixed), 3)))]
+        if self.prescribed is not None:
+            full = ~np.isnan(self.prescribed[1]).any(axis=1)
+            held.append((self.prescribed[0][full], self.prescribed[1][full]))
+        ids = np.concatenate([a for a, _ in held])
+        disp = np.concatenate([d for _, d in held])
+        for p in self.planes:
+            g0 = p.gap(X, 0.0)
+            if (g0 < -tol).any():
+                k = int(np.argmin(g0))
+                raise FEMError(
+                    f"plane {p.name!r}: {int((g0 < -tol).sum())} nodes start inside it (node {k} "
+                    f"by {-g0[k]:.3g} mm); move the plane's point to the body's surface or beyond"
+                )
+            if len(ids):
+                g1 = p.gap(X[ids] + disp, 1.0)
+                if (g1 < -tol).any():
+                    k = int(np.argmin(g1))
+                    raise FEMError(
+                        f"plane {p.name!r} would cross {int((g1 < -tol).sum())} fixed/prescribed "
+                        f"nodes (node {ids[k]} by {-g1[k]:.3g} mm at full travel): held nodes "
+                        "cannot move out of its way and the elements between would invert. "
+                        "Reduce the plane's travel, or fix only nodes the plates never reach "
+                        "(e.g. a chest-wall face no taller than the final thickness)"
+                    )
+
+
+@dataclass(frozen=True)
+class Result:
+    """Solution of a :class:`Problem` (all arrays read-only).
+
+    Attributes
+    ----------
+    displacement : (n, 3) float, mm
+    load : float
+        Load factor reached (1.0 when converged).
+    converged : bool
+    reactions : (n, 3) float, N
+        Force the supports (fixed, prescribed, rollers, planes) exert on each node.
+    boundary_forces : dict name -> (3,) float, N
+        Sums of ``reactions`` over "fixed", "prescribed" and "rollers[i]".
+    plane_forces : (p, 3) float, N
+        Force each plane exerts on the body (along its normal; the paddle force is its norm).
+    contact_nodes : (p, n) bool
+        Active contact set per plane.
+    contact_area_mm2 : (p,) float
+        Deformed area of the boundary faces whose three nodes are all in contact.
+    contact_pressure_kpa : (p, n) float
+        Contact force / tributary contact area per node (0 off contact), kPa.
+    J : (m,) float
+        det F per tet.
+    J_nodal : (n,) float
+        Nodally averaged volume ratio (the one the volumetric energy uses).
+    pressure_kpa : (m,) float
+        Volumetric pressure per tet (positive in tension), kPa.
+    cauchy_stress : (m, 3, 3) float, kPa
+    energy : float
+        Stored energy, µJ (kPa·mm³).
+    history : list of dict
+        Per accepted or rejected step: ``load``, ``dload``, ``iterations``, ``residuals``
+        (relative force norms per iteration), ``energies`` (relative energy norms),
+        ``active`` (contact nodes per plane), ``time_s``, ``status``.
+    state_path : str or None
+        Where the last converged state was saved after a failure.
+    wall_time_s : float
+    linear_solver : str
+    """
+
+    displacement: np.ndarray
+    load: float
+    converged: bool
+    reactions: np.ndarray
+    boundary_forces: dict
+    plane_forces: np.ndarray
+    contact_nodes: np.ndarray
+    contact_area_mm2: np.ndarray
+    contact_pressure_kpa: np.ndarray
+    J: np.ndarray
+    J_nodal: np.ndarray
+    pressure_kpa: np.ndarray
+    cauchy_stress: np.ndarray
+    energy: float
+    history: list
+    state_path: str | None
+    wall_time_s: float
+    linear_solver: str
+
+
+class _System:
+    """Precomputed element data and the evaluation of energy, residual and tangent."""
+
+    def __init__(self, problem: Problem):
+        self.problem = problem
+        mesh = problem.mesh
+        self.X = np.asarray(mesh.nodes)
+        self.tets = np.asarray(mesh.tets)
+        self.n, self.m = mesh.n_nodes, mesh.n_tets
+        self.nodal = problem.volumetric == "nodal"
+        self.dN, self.V = reference_gradients(self.X, self.tets)
+        ids = np.asarray(mesh.material)
+        keys = sorted(problem.materials)
+        coef = np.array([problem.materials[k].coefficients() for k in keys], float)
+        rho = np.array([problem.materials[k].density_kg_m3 for k in keys], float)
+        lut = np.searchsorted(keys, ids)
+        self.mu, self.coupled = coef[lut, 0], coef[lut, 1].astype(bool)
+        self.kq, self.kl = coef[lut, 2], coef[lut, 3]
+        self.pattern = Pattern(self.tets, self.n, augmented=self.nodal)
+        if self.nodal:
+            self.Va = self.pattern.nodal(self.V)
+            self.wq = self.pattern.nodal(self.V * self.kq)
+            self.wl = self.pattern.nodal(self.V * self.kl)
+        fext = np.zeros((self.n, 3))
+        if problem.gravity is not None:
+            # ρ [kg/m³] g [m/s²] = N/m³ = 1e-9 N/mm³ = 1e-6 mN/mm³
+            b = (rho[lut] * self.V * 1e-6)[:, None] * np.asarray(problem.gravity)[None, :]
+            fext += self.pattern.vector(np.repeat(b[:, None, :] / 4.0, 4, axis=1))
+        if problem.forces is not None:
+            np.add.at(fext, problem.forces[0], problem.forces[1] * MN_PER_N)
+        self.fext = fext
+        self.L = float(np.ptp(self.X, axis=0).max())
+        self.h = np.asarray(mesh.edge_length)
+        self.force_scale = float(self.mu.max() * self.L**2)
+
+    def evaluate(self, u, load, tangent=True):
+        """Energy, residual (n, 3) mN, matrix parts, and per-element/nodal state."""
+        x = self.X + u
+        F = deformation_gradient(x, self.tets, self.dN)
+        J = np.linalg.det(F)
+        out = {"F": F, "J": J, "valid": bool((J > 0).all())}
+        if not out["valid"]:
+            return out
+        W, f, K, h, J = element_kernels(F, self.dN, self.V, self.mu, self.coupled, tangent)
+        v = self.V * J
+        if self.nodal:
+            Ja = self.pattern.nodal(v) / self.Va
+            if not (Ja > 0).all():
+                out["valid"] = False
+                return out
+            U, dU, d2U = volumetric_part(Ja, self.wq, self.wl)
+            pa = dU / self.Va
+            pe = pa[self.tets].mean(axis=1)
+            out["Ja"], out["pa"] = Ja, pa
+        else:
+            U, dU, d2U = volumetric_part(J, self.V * self.kq, self.V * self.kl)
+            pe = dU / self.V
+            out["Ja"] = self.pattern.nodal(v) / self.pattern.nodal(self.V)
+        fp, Kp, g = pressure_kernels(pe, v, h, tangent)
+        fint = self.pattern.vector(f + fp)
+        r = fint - load * self.fext
+        energy = W.sum() + U.sum() - load * np.sum(self.fext * u)
+        out.update(energy=float(energy), r=r, fint=fint, pe=pe, Pcoef=None)
+        if tangent:
+            Ke = K + Kp
+            if self.nodal:
+                out["Bb"] = self.pattern.bblocks(g, 0.25)
+                out["Dinv"] = self.Va**2 / d2U
+            else:
+                Ke = Ke + (d2U / self.V**2)[:, None, None, None, None] * np.einsum(
+                    "mai,mbk->maibk", g, g
+                )
+            out["Kb"] = self.pattern.blocks(Ke)
+        return out
+
+
+def _basis(nrm: np.ndarray) -> np.ndarray:
+    """(k, 3, 3) orthonormal frames whose first row is the unit normal (k, 3)."""
+    a = np.eye(3)[np.argmin(np.abs(nrm), axis=1)]
+    t1 = np.cross(nrm, a)
+    t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
+    t2 = np.cross(nrm, t1)
+    return np.stack([nrm, t1, t2], axis=1)
+
+
+class _Constraints:
+    """Static supports + the contact active set -> nodal frames, masks and targets."""
+
+    def __init__(self, system: _System):
+        self.s = system
+        pb = system.problem
+        n = system.n
+        self.held = np.zeros(n, bool)
+        self.held[pb.fixed] = True
+        self.pres_ids = np.zeros(0, np.int64)
+        self.pres_d = np.zeros((0, 3))
+        if pb.prescribed is not None:
+            self.pres_ids, self.pres_d = np.asarray(pb.prescribed[0]), np.asarray(pb.prescribed[1])
+            self.held[self.pres_ids[~np.isnan(self.pres_d).any(axis=1)]] = True
+        self.planes = pb.planes
+        cand = np.zeros(n, bool)
+        cand[np.asarray(pb.mesh.boundary_nodes)] = True
+        cand[self.pres_ids] = False
+        self.candidates = np.flatnonzero(cand & ~self.held)
+        self.roller_rows = []  # (ids, normal)
+        for ids, nrm in pb.rollers:
+            ids = np.asarray(ids)
+            self.roller_rows.append((ids[~self.held[ids]], np.asarray(nrm)))
+
+    def build(self, active, load, u):
+        """Nodal frames R (n, 3, 3), constrained local dofs (n, 3) and their targets (n, 3)."""
+        s = self.s
+        n = s.n
+        R = np.broadcast_to(np.eye(3), (n, 3, 3)).copy()
+        cons = np.zeros((n, 3), bool)
+        target = np.zeros((n, 3))
+        fixed = np.asarray(s.problem.fixed)
+        cons[fixed] = True
+        pm = ~np.isnan(self.pres_d)
+        cons[self.pres_ids] |= pm
+        target[self.pres_ids] = np.where(pm, load * np.nan_to_num(self.pres_d), 0.0)
+        rows_n, rows_d, rows_t = [], [], []
+        for ids, nrm in self.roller_rows:
+            rows_n.append(ids)
+            rows_d.append(np.broadcast_to(nrm, (len(ids), 3)))
+            rows_t.append(np.zeros(len(ids)))
+        for p, act in zip(self.planes, active, strict=True):
+            ids = np.flatnonzero(act)
+            rows_n.append(ids)
+            rows_d.append(np.broadcast_to(np.asarray(p.normal), (len(ids), 3)))
+            rows_t.append(p.offset(s.X[ids], load))
+        if rows_n:
+            nid = np.concatenate(rows_n)
+            dirs = np.concatenate(rows_d)
+            tv = np.concatenate(rows_t)
+        else:
+            nid = np.zeros(0, np.int64)
+        rotated = np.zeros(n, bool)
+        if len(nid):
+            cnt = np.bincount(nid, minlength=n)
+            single = cnt[nid] == 1
+            # one constraint direction
+            ni, di, ti = nid[single], dirs[single], tv[single]
+            ax = np.abs(di).max(axis=1) > 1 - 1e-12
+            k = np.argmax(np.abs(di), axis=1)
+            a_n, a_k = ni[ax], k[ax]
+            cons[a_n, a_k] = True
+            target[a_n, a_k] = ti[ax] / di[ax, a_k]
+            o = ~ax
+            if o.any():
+                R[ni[o]] = _basis(di[o])
+                cons[ni[o], 0] = True
+                target[ni[o], 0] = ti[o]
+                rotated[ni[o]] = True
+            # several directions at one node (e.g. roller + plate): Gram-Schmidt, small loop
+            for node in np.unique(nid[~single]):
+                sel = nid == node
+                basis, tt = [], []
+                for d, t in zip(dirs[sel], tv[sel], strict=True):
+                    # constraint d·u = t; project out earlier directions
+                    w, c = d.copy(), t
+                    for b_, tb in zip(basis, tt, strict=True):
+                        w, c = w - (w @ b_) * b_, c - (d @ b_) * tb
+                    ln = np.linalg.norm(w)
+                    if ln > 1e-8:
+                        basis.append(w / ln)
+                        tt.append(c / ln)
+                if len(basis) == 3:
+                    Rn = np.array(basis)
+                else:
+                    Rn = _basis(basis[0][None])[0] if len(basis) == 1 else None
+                    if Rn is None:
+                        Rn = np.array([basis[0], basis[1], np.cross(basis[0], basis[1])])
+                R[node] = Rn
+                cons[node, : len(basis)] = True
+                target[node, : len(basis)] = tt
+                rotated[node] = True
+        return R, rotated, cons, target
+
+
+def _rotate(ev, R, rotated, pattern):
+    """Express residual and matrix blocks in the nodal frames (in place on copies)."""
+    r = np.einsum("nij,nj->ni", R, ev["r"]) if rotated.any() else ev["r"]
+    out = {"r": r}
+    if "Kb" in ev:
+        Kb, Bb = ev["Kb"], ev.get("Bb")
+        if rotated.any():
+            blk = np.flatnonzero(rotated[pattern.brow] | rotated[pattern.bcol])
+            Kb = Kb.copy()
+            Kb[blk] = np.einsum(
+                "bij,bjk,blk->bil", R[pattern.brow[blk]], Kb[blk], R[pattern.bcol[blk]]
+            )
+            if Bb is not None:
+                Bb = Bb.copy()
+                Bb[blk] = np.einsum("bij,bj->bi", R[pattern.bcol[blk]], Bb[blk])
+        out["Kb"], out["Bb"] = Kb, Bb
+    return out
+
+
+def _result(system, cons_obj, u, load, active, ev, history, converged, state_path, t0, lin):
+    pb = system.problem
+    x = system.X + u
+    n = system.n
+    react_mn = ev["r"] if ev is not None and "r" in ev else np.zeros((n, 3))
+    # external loads balance internal forces on free dofs; reactions live on supports only
+    sup = np.zeros(n, bool)
+    sup[np.asarray(pb.fixed)] = True
+    sup[cons_obj.pres_ids] = True
+    for ids, _ in cons_obj.roller_rows:
+        sup[ids] = True
+    for act in active:
+        sup |= act
+    react = np.where(sup[:, None], react_mn, 0.0) / MN_PER_N
+    bforces = {"fixed": react[np.asarray(pb.fixed)].sum(axis=0)}
+    if pb.prescribed is not None:
+        bforces["prescribed"] = react[cons_obj.pres_ids].sum(axis=0)
+    for i, (ids, _) in enumerate(pb.rollers):
+        bforces[f"rollers[{i}]"] = react[np.asarray(ids)].sum(axis=0)
+    faces = np.asarray(pb.mesh.boundary_faces)
+    area_all = tributary_areas(x, faces)
+    P = len(pb.planes)
+    pf = np.zeros((P, 3))
+    carea = np.zeros(P)
+    cpress = np.zeros((P, n))
+    cn = np.zeros((P, n), bool)
+    for i, (p, act) in enumerate(zip(pb.planes, active, strict=True)):
+        nrm = np.asarray(p.normal)
+        lam = react_mn[act] @ nrm  # mN, compressive > 0
+        pf[i] = lam.sum() * nrm / MN_PER_N
+        # contact area: boundary faces with all three nodes in contact (exact on a flat plane)
+        cf = faces[act[faces].all(axis=1)]
+        area = tributary_areas(x, cf)
+        carea[i] = area.sum()
+        a_node = np.where(area[act] > 0, area[act], area_all[act])
+        cpress[i, act] = lam / np.maximum(a_node, 1e-300)  # mN/mm² = kPa
+        cn[i] = act
+    F = deformation_gradient(x, system.tets, system.dN)
+    J = np.linalg.det(F)
+    from .material import element_part
+
+    _, al, be, *_ = element_part(F, system.mu, system.coupled)
+    pe = ev["pe"] if ev is not None and "pe" in ev else np.zeros(system.m)
+    FFt = np.einsum("mij,mkj->mik", F, F)
+    sig = (system.mu / J)[:, None, None] * (
+        al[:, None, None] * FFt + be[:, None, None] * np.eye(3)
+    ) + pe[:, None, None] * np.eye(3)
+    Ja = ev["Ja"] if ev is not None and "Ja" in ev else np.ones(n)
+    return Result(
+        displacement=_ro(u),
+        load=float(load),
+        converged=bool(converged),
+        reactions=_ro(react),
+        boundary_forces={k: _ro(v) for k, v in bforces.items()},
+        plane_forces=_ro(pf),
+        contact_nodes=_ro(cn),
+        contact_area_mm2=_ro(carea),
+        contact_pressure_kpa=_ro(cpress),
+        J=_ro(J),
+        J_nodal=_ro(Ja),
+        pressure_kpa=_ro(pe),
+        cauchy_stress=_ro(sig),
+        energy=float(ev["energy"]) if ev is not None and "energy" in ev else 0.0,
+        history=list(history),
+        state_path=state_path,
+        wall_time_s=time.perf_counter() - t0,
+        linear_solver=lin.name,
+    )
+
+
+class _StepFailed(Exception):
+    residuals: list = []
+
+
+def solve(
+    problem: Problem,
+    *,
+    steps: int = 10,
+    max_steps: int = 200,
+    min_dload: float = 1e-4,
+    max_dload: float | None = None,
+    max_iter: int = 25,
+    easy_iterations: int = 5,
+    tol: float = 1e-8,
+    energy_tol: float = 1e-12,
+    linear: str = "auto",
+    line_search: bool = True,
+    predictor: bool = True,
+    progress: Callable[[dict], None] | None = None,
+    checkpoint: str | os.PathLike | None = None,
+) -> Result:
+    """Solve ``problem`` by Newton–Raphson with line search and adaptive load steps.
+
+    Parameters
+    ----------
+    steps : int
+        Initial number of equal load steps (the first step is 1/steps).
+    max_steps : int
+        Most step attempts (accepted + cut back) before giving up.
+    min_dload, max_dload : float
+        Smallest step before giving up; largest step (default 2/steps).
+    max_iter : int
+        Newton iterations per step before the step is cut back.
+    easy_iterations : int
+        A step that converges in at most this many iterations grows the next by 1.5.
+    tol : float
+        Force tolerance: ‖r_free‖ ≤ tol · ‖f_int‖ (f_int includes the support reactions).
+    energy_tol : float
+        Energy tolerance: |Δu·r| ≤ energy_tol · |Δu₀·r₀| of the step.
+    linear : {"auto", "direct", "pardiso", "scipy", "cg"}
+        Linear solver (see :func:`fem.linear.make_linear_solver`).
+    line_search : bool
+        Backtrack when an element would invert or the residual grows a thousandfold.
+    predictor : bool
+        Start each step from the last increment extrapolated to the new load.
+    progress : callable(dict) or None
+        Called with each step's history entry.
+    checkpoint : path or None
+        Where to save the last converged state if the solve fails (default: a new file in
+        the temporary directory).  The raised :class:`FEMError` names it.
+
+    Returns
+    -------
+    Result
+
+    Raises
+    ------
+    FEMError
+        When the load cannot be reached; ``err.result`` holds the last converged state
+        (``converged=False``), ``err.state_path`` its file.
+    """
+    t0 = time.perf_counter()
+    s = _System(problem)
+    cons = _Constraints(s)
+    pat = s.pattern
+    lin = make_linear_solver(linear, pat, pat.size)
+    max_dload = 2.0 / steps if max_dload is None else max_dload
+    P = len(problem.planes)
+    n = s.n
+    u = np.zeros((n, 3))
+    load = 0.0
+    active = [np.zeros(n, bool) for _ in range(P)]
+    history: list[dict] = []
+    dload = 1.0 / steps
+    attempts = 0
+    u_prev, dload_prev = None, 0.0
+    ev_conv = s.evaluate(u, 0.0, tangent=False)
+    gap_tol = 1e-6 * s.h  # (n,) mm: penetration allowed at inactive nodes
+
+    def update_active(u_, load_, act, r_, ref, touch=False, release=True):
+        """Add penetrating (or, with ``touch``, touching) candidates, release tensile contact
+        nodes; return the new sets and whether they changed."""
+        changed = False
+        x = s.X + u_
+        new = []
+        for p, a in zip(problem.planes, act, strict=True):
+            a = a.copy()
+            c = cons.candidates
+            g = p.gap(x[c], load_)
+            add = c[(g < (gap_tol[c] if touch else -gap_tol[c])) & ~a[c]]
+            if r_ is not None and release:
+                ids = np.flatnonzero(a)
+                lam = r_[ids] @ np.asarray(p.normal)
+                rel = ids[lam < -1e-10 * ref]
+            else:
+                rel = np.zeros(0, np.int64)
+            if len(add) or len(rel):
+                changed = True
+            a[add] = True
+            a[rel] = False
+            new.append(a)
+        return new, changed
+
+    def step(load_new, u0, act0, u_pred=None):
+        u_ = u0.copy() if u_pred is None else u_pred.copy()
+        act = [a.copy() for a in act0]
+        act, changed0 = update_active(u_, load_new, act, None, 1.0, touch=True)
+        residuals, energies = [], []
+        e0 = None
+        ev = s.evaluate(u_, load_new, tangent=True)
+        if not ev["valid"] and u_pred is not None:  # extrapolation went too far: restart
+            u_ = u0.copy()
+            ev = s.evaluate(u_, load_new, tangent=True)
+        if not ev["valid"]:
+            raise _StepFailed("inverted element at the start of the step")
+        for it in range(max_iter):
+            R, rot, c, tgt = cons.build(act, load_new, u_)
+            loc = _rotate(ev, R, rot, pat)
+            uloc = np.einsum("nij,nj->ni", R, u_) if rot.any() else u_
+            delta = np.where(c, tgt - uloc, 0.0)
+            free = ~c
+            rfree = np.where(free, loc["r"], 0.0)
+            ref = max(
+                np.linalg.norm(ev["fint"]), np.linalg.norm(load_new * s.fext), 1e-12 * s.force_scale
+            )
+            fr = np.linalg.norm(rfree) / ref
+            residuals.append(float(fr))
+            if not np.isfinite(fr) or fr > 1e8:
+                raise _StepFailed(f"residual diverged ({fr:.3g})")
+            cons_max = np.abs(delta).max() if delta.size else 0.0
+            e_ok = not energies or energies[-1] <= energy_tol
+            if fr <= tol and cons_max <= 1e-10 * s.L and e_ok and (it > 0 or changed0 is False):
+                return u_, act, ev, it, residuals, energies
+            if "Kb" not in ev:
+                ev = s.evaluate(u_, load_new, tangent=True)
+                loc = _rotate(ev, R, rot, pat)
+            data = pat.csr_data(loc["Kb"], loc.get("Bb"), ev.get("Dinv"))
+            cu = np.zeros(pat.size, bool)
+            cu[: 3 * n] = c.ravel()
+            dvec = np.zeros(pat.size)
+            dvec[: 3 * n] = delta.ravel()
+            rhs = np.zeros(pat.size)
+            rhs[: 3 * n] = -loc["r"].ravel()
+            if cons_max > 0:
+                rhs -= pat.sym_matvec(data, dvec)
+            scale = float(np.mean(np.abs(data[pat.diag[: 3 * n]])))
+            rhs[cu] = scale * dvec[cu]
+            datac = pat.constrain(data, cu, scale)
+            try:
+                xsol = lin.solve(datac, rhs, {"x": s.X + u_, "R": R})
+            except (np.linalg.LinAlgError, RuntimeError) as e:
+                raise _StepFailed(f"linear solve failed: {e}") from e
+            if not np.isfinite(xsol).all():
+                raise _StepFailed("linear solve returned NaN")
+            dloc = xsol[: 3 * n].reshape(n, 3)
+            du = np.einsum("nji,nj->ni", R, dloc) if rot.any() else dloc
+            s0 = float(np.sum(np.where(free, dloc * loc["r"], 0.0)))
+            en = abs(s0)
+            # reference: the largest so far in the step, at least the work of a residual at
+            # tolerance over the body size (so a step that starts converged stays converged)
+            floor = tol * ref * s.L
+            e0 = max(en, floor) if e0 is None else max(e0, en)
+            energies.append(en / e0)
+            # step length: limit how deep a free node may enter a plane in one iteration
+            # (0.2 of its edge length), so that nodes join the contact set with small
+            # corrections instead of being pushed back through their neighbours
+            eta, tries = 1.0, 0
+            xc = s.X[cons.candidates] + u_[cons.candidates]
+            for p, a in zip(problem.planes, act, strict=True):
+                free_c = ~a[cons.candidates]
+                g0 = p.gap(xc, load_new)
+                dg = du[cons.candidates] @ np.asarray(p.normal)
+                lim = -0.2 * s.h[cons.candidates]
+                hit = free_c & (g0 + dg < lim) & (dg < 0) & (g0 > lim)
+                if hit.any():
+                    eta = min(eta, float(np.min((lim[hit] - g0[hit]) / dg[hit])))
+            eta = max(eta, 0.05)
+            while True:
+                ut = u_ + eta * du
+                evt = s.evaluate(ut, load_new, tangent=False)
+                if evt["valid"]:
+                    break
+                eta *= 0.5
+                tries += 1
+                if tries > 8:
+                    raise _StepFailed("an element inverts along the Newton direction")
+            # (skipped while a constraint increment is applied: the free-dof slope alone does
+            # not measure that step)
+            if line_search and cons_max <= 1e-10 * s.L:
+                # safeguard only: nearly incompressible Newton steps often raise the potential
+                # at first (second-order volume error times κ) yet converge quadratically, so a
+                # full step is kept unless the residual blows up; then halve it.
+                def rnorm(e, R=R, rot=rot, free=free):
+                    rr = np.einsum("nij,nj->ni", R, e["r"]) if rot.any() else e["r"]
+                    return np.linalg.norm(np.where(free, rr, 0.0))
+
+                r_now = np.linalg.norm(rfree)
+                for _ in range(4):
+                    if rnorm(evt) <= 1e3 * r_now:
+                        break
+                    evn = s.evaluate(u_ + 0.5 * eta * du, load_new, tangent=False)
+                    if not evn["valid"]:
+                        break
+                    eta, evt = 0.5 * eta, evn
+            u_ = u_ + eta * du
+            ev = evt
+            # release tensile contact nodes only near equilibrium, where reactions mean
+            # something (releasing on early iterates makes the set flip-flop)
+            r_new = np.linalg.norm(np.where(free, _rotate(ev, R, rot, pat)["r"], 0.0)) / ref
+            act, changed = update_active(u_, load_new, act, ev["r"], ref, release=r_new < 1e-3)
+            if it >= 8 and min(residuals[-4:]) > 0.5 * max(residuals[-8:-4]):
+                raise _StepFailed("Newton stagnates")
+            if changed:
+                energies[-1] = max(energies[-1], 1.0)  # force another iteration
+        err = _StepFailed(f"no convergence in {max_iter} iterations")
+        err.residuals = residuals
+        raise err
+
+    def fail(msg):
+        path = checkpoint
+        if path is None:
+            fd, path = tempfile.mkstemp(prefix="fem_state_", suffix=".npz")
+            os.close(fd)
+        res = _result(s, cons, u, load, active, ev_conv, history, False, str(path), t0, lin)
+        from .io import save_state
+
+        save_state(path, res)
+        lin.close()
+        raise FEMError(
+            f"{msg} at load {load:.4g}; last converged state saved to {path}",
+            result=res,
+            state_path=str(path),
+        )
+
+    while load < 1.0 - 1e-12:
+        dload = min(dload, 1.0 - load)
+        attempts += 1
+        if attempts > max_steps:
+            fail(f"gave up after {max_steps} step attempts")
+        ts = time.perf_counter()
+        try:
+            # predictor: extrapolate the last converged increment to the new load
+            pred = None
+            if predictor and u_prev is not None and dload_prev > 0:
+                pred = u + (dload / dload_prev) * (u - u_prev)
+            u_new, act_new, ev_new, its, res, ens = step(load + dload, u, active, pred)
+        except _StepFailed as e:
+            entry = dict(
+                load=load + dload,
+                dload=dload,
+                iterations=None,
+                status=f"cut: {e}",
+                residuals=list(e.residuals),
+                time_s=time.perf_counter() - ts,
+            )
+            history.append(entry)
+            if progress:
+                progress(entry)
+            dload *= 0.5
+            if dload < min_dload:
+                fail(f"step size fell below min_dload={min_dload} ({e})")
+            continue
+        u_prev, dload_prev = u, dload
+        u, active, ev_conv = u_new, act_new, ev_new
+        load = load + dload
+        entry = dict(
+            load=load,
+            dload=dload,
+            iterations=its,
+            residuals=res,
+            energies=ens,
+            active=[int(a.sum()) for a in active],
+            time_s=time.perf_counter() - ts,
+            factorizations=lin.factorizations,
+            status="converged",
+        )
+        history.append(entry)
+        if progress:
+            progress(entry)
+        if its <= easy_iterations:
+            dload = min(dload * 1.5, max_dload)
+    res = _result(s, cons, u, load, active, ev_conv, history, True, None, t0, lin)
+    lin.close()
+    return res

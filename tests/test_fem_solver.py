@@ -1,0 +1,249 @@
+"""Solver verification: patch test, the frictionless-plate cube against its closed form (by
+prescribed displacement and by rigid-plate contact), Newton's quadratic rate, near-zero
+volume change, setup errors, failure checkpoints and VTU output."""
+
+import numpy as np
+import pytest
+from scipy.optimize import brentq
+
+from fem import FEMError, NeoHookean, Problem, RigidPlane, TetMesh, load_state, solve, write_vtu
+from fem.mesh import box_mesh, half_ellipsoid_mesh, orient
+
+E_KPA, H = 5.0, 10.0
+
+
+def closed_form(nu, s):
+    """Cube between frictionless plates, F = diag(t, t, s), coupled neo-Hookean (DESIGN.md)."""
+    m = NeoHookean.from_E_nu(E_KPA, nu, form="coupled")
+    mu, lam = m.mu_kpa, m.lambda_kpa
+    t = brentq(lambda t: mu * (t * t - 1) + lam * np.log(s * t * t), 0.5, 3.0)
+    return t, mu * (s * s - t * t) / s
+
+
+def test_closed_form_reference_numbers():
+    t, P = closed_form(0.49, 0.5)
+    assert (round(t, 4), round(P, 3)) == (1.4004, -5.742)
+    t, P = closed_form(0.499, 0.5)
+    assert (round(t, 4), round(P, 3)) == (1.4128, -5.824)
+
+
+def _symmetry_rollers(X):
+    return [
+        (np.flatnonzero(X[:, 0] < 1e-9), (1, 0, 0)),
+        (np.flatnonzero(X[:, 1] < 1e-9), (0, 1, 0)),
+    ]
+
+
+@pytest.mark.parametrize("nu", [0.49, 0.499])
+@pytest.mark.parametrize("s", [0.9, 0.7, 0.5])
+def test_cube_prescribed_matches_closed_form(nu, s):
+    mesh = box_mesh((2, 2, 2), size=(H, H, H))
+    X = mesh.nodes
+    top, bot = np.flatnonzero(X[:, 2] > H - 1e-9), np.flatnonzero(X[:, 2] < 1e-9)
+    d = np.full((len(top), 3), np.nan)
+    d[:, 2] = (s - 1) * H  # z prescribed, x and y free (frictionless)
+    pr = Problem(
+        mesh,
+        {0: NeoHookean.from_E_nu(E_KPA, nu, form="coupled")},
+        rollers=[(bot, (0, 0, 1)), *_symmetry_rollers(X)],
+        prescribed=(top, d),
+    )
+    r = solve(pr, steps=4)
+    t, P = closed_form(nu, s)
+    P_fe = r.boundary_forces["prescribed"][2] * 1000 / H**2  # N -> mN = kPa mm²; nominal
+    assert P_fe == pytest.approx(P, rel=1e-8)
+    assert 1 + r.displacement[:, 0].max() / H == pytest.approx(t, rel=1e-8)
+
+
+@pytest.mark.parametrize("nu", [0.49, 0.499])
+@pytest.mark.parametrize("s", [0.9, 0.7, 0.5])
+def test_cube_between_rigid_plates_matches_closed_form(nu, s):
+    mesh = box_mesh((3, 3, 3), size=(H, H, H))
+    X = mesh.nodes
+    planes = [
+        RigidPlane((0, 0, 0), (0, 0, 1), name="support"),
+        RigidPlane((0, 0, H), (0, 0, -1), travel=(0, 0, (s - 1) * H), name="paddle"),
+    ]
+    pr = Problem(
+        mesh,
+        {0: NeoHookean.from_E_nu(E_KPA, nu, form="coupled")},
+        rollers=_symmetry_rollers(X),
+        planes=planes,
+    )
+    r = solve(pr, steps=4)
+    t, P = closed_form(nu, s)
+    assert r.plane_forces[1][2] * 1000 / H**2 == pytest.approx(P, rel=5e-3)
+    assert r.plane_forces[0][2] == pytest.approx(-r.plane_forces[1][2], rel=1e-8)
+    assert r.contact_area_mm2[1] == pytest.approx((t * H) ** 2, rel=5e-3)
+    gap = planes[1].gap(X + r.displacement, 1.0)
+    assert gap.min() > -0.01 * mesh.edge_length.min()  # penetration < 1 % of an edge
+    # uniform contact pressure equals the Cauchy stress |P| / t²
+    p = r.contact_pressure_kpa[1][r.contact_nodes[1]]
+    assert np.median(p) == pytest.approx(-P / t**2, rel=5e-2)
+
+
+def test_patch_test_affine_field_is_exact():
+    rng = np.random.default_rng(3)
+    m = box_mesh((3, 3, 3), size=(H, H, H))
+    X = m.nodes.copy()
+    inner = np.all((X > 1e-9) & (X < H - 1e-9), axis=1)
+    X[inner] += rng.uniform(-1.0, 1.0, (inner.sum(), 3))  # distorted interior
+    mesh = TetMesh(X, orient(X, m.tets))
+    F0 = np.array([[1.1, 0.1, 0.0], [0.0, 0.95, 0.05], [0.02, 0.0, 0.9]])
+    bnd = np.flatnonzero(~inner)
+    for vol in ("nodal", "element"):
+        pr = Problem(
+            mesh,
+            {0: NeoHookean.from_E_nu(E_KPA, 0.499)},
+            volumetric=vol,
+            prescribed=(bnd, X[bnd] @ (F0 - np.eye(3)).T),
+        )
+        r = solve(pr, steps=2)
+        np.testing.assert_allclose(r.displacement, X @ (F0 - np.eye(3)).T, atol=1e-9 * H)
+        np.testing.assert_allclose(r.J, np.linalg.det(F0), rtol=1e-10)
+
+
+def test_newton_converges_quadratically():
+    mesh = box_mesh((3, 3, 3), size=(H, H, H))
+    X = mesh.nodes
+    top = np.flatnonzero(X[:, 2] > H - 1e-9)
+    bot = np.flatnonzero(X[:, 2] < 1e-9)
+    pr = Problem(
+        mesh,
+        {0: NeoHookean.from_E_nu(E_KPA, 0.49)},
+        fixed=bot,
+        forces=(top, np.tile([2e-4, 0.0, -3e-4], (len(top), 1))),
+    )  # N, shear + push
+    r = solve(pr, steps=1, tol=1e-12, energy_tol=1e-20, max_iter=12)
+    res = np.array(r.history[0]["residuals"])
+    # quadratic: r_{k+1} <= C r_k² once r_k is small (and above the round-off floor)
+    pairs = [(a, b) for a, b in zip(res[:-1], res[1:], strict=True) if 1e-10 < a < 1e-2]
+    assert len(pairs) >= 2
+    assert all(b <= 10 * a * a for a, b in pairs)
+    assert np.log(pairs[-1][1] / pairs[-1][0]) / np.log(pairs[-2][1] / pairs[-2][0]) > 1.8
+
+
+def test_volume_is_preserved_at_nu_04999_under_50_percent_compression():
+    mesh = half_ellipsoid_mesh((30.0, 40.0, 25.0), n=3)
+    X = mesh.nodes
+    h = 25.0
+    planes = [
+        RigidPlane((0, 0, -h), (0, 0, 1), (0, 0, h / 2), name="support"),
+        RigidPlane((0, 0, h), (0, 0, -1), (0, 0, -h / 2), name="paddle"),
+    ]
+    pr = Problem(
+        mesh,
+        {0: NeoHookean.from_E_nu(E_KPA, 0.4999)},
+        rollers=[(np.flatnonzero(X[:, 0] < 1e-9), (1, 0, 0))],
+        planes=planes,
+    )
+    nodes_before = mesh.nodes.copy()
+    r = solve(pr, steps=8)
+    V0 = mesh.volumes.sum()
+    dV = (r.J * mesh.volumes).sum() / V0 - 1
+    assert abs(dV) < 1e-3
+    z = (X + r.displacement)[:, 2]
+    assert z.max() - z.min() == pytest.approx(h, abs=1e-6)  # thickness reached
+    assert r.plane_forces[1][2] < 0 and r.contact_area_mm2.min() > 0
+    np.testing.assert_array_equal(mesh.nodes, nodes_before)  # inputs never modified
+    assert not mesh.nodes.flags.writeable
+
+
+def test_inputs_are_copied_and_not_modified():
+    m = box_mesh((1, 1, 1))
+    nodes, tets = m.nodes.copy(), m.tets.copy()
+    n0, t0 = nodes.copy(), tets.copy()
+    mesh = TetMesh(nodes, tets)
+    ids = np.array([0, 1, 2, 3])
+    d = np.zeros((4, 3))
+    pr = Problem(mesh, {0: NeoHookean(1.0, 100.0)}, fixed=ids)
+    solve(pr, steps=1)
+    np.testing.assert_array_equal(nodes, n0)
+    np.testing.assert_array_equal(tets, t0)
+    assert ids.tolist() == [0, 1, 2, 3] and not d.any()
+
+
+def test_setup_errors_name_the_problem():
+    m = box_mesh((1, 1, 1), size=(H, H, H))
+    bad = m.tets.copy()
+    bad[0, [2, 3]] = bad[0, [3, 2]]
+    with pytest.raises(FEMError, match="inverted"):
+        TetMesh(m.nodes, bad)
+    with pytest.raises(FEMError, match="outside"):
+        TetMesh(m.nodes, m.tets + 100)
+    mat = {0: NeoHookean(1.0, 100.0)}
+    with pytest.raises(FEMError, match="no material"):
+        Problem(m, {1: NeoHookean(1.0, 100.0)})
+    with pytest.raises(FEMError, match="outside"):
+        Problem(m, mat, fixed=[999])
+    # a fixed face taller than the final gap: the paddle would cross fixed nodes
+    fixed = np.flatnonzero(m.nodes[:, 0] < 1e-9)
+    paddle = RigidPlane((0, 0, H), (0, 0, -1), (0, 0, -H / 2), name="paddle")
+    with pytest.raises(FEMError, match="would cross"):
+        Problem(m, mat, fixed=fixed, planes=[paddle])
+    with pytest.raises(FEMError, match="start inside"):
+        Problem(m, mat, planes=[RigidPlane((0, 0, H / 2), (0, 0, -1))])
+    with pytest.raises(FEMError, match="nu must be"):
+        NeoHookean.from_E_nu(5.0, 0.5)
+
+
+def test_failed_solve_saves_last_converged_state(tmp_path):
+    m = box_mesh((2, 2, 2), size=(H, H, H))
+    X = m.nodes
+    bot, top = np.flatnonzero(X[:, 2] < 1e-9), np.flatnonzero(X[:, 2] > H - 1e-9)
+    d = np.zeros((len(top), 3))
+    d[:, 2] = -1.5 * H  # through the floor: elements must invert
+    pr = Problem(m, {0: NeoHookean.from_E_nu(E_KPA, 0.49)}, fixed=bot, prescribed=(top, d))
+    path = tmp_path / "state.npz"
+    with pytest.raises(FEMError, match="state.npz") as ei:
+        solve(pr, steps=2, min_dload=0.05, checkpoint=path)
+    err = ei.value
+    assert err.result is not None and not err.result.converged
+    assert 0.0 < err.result.load < 1.0
+    st = load_state(path)
+    np.testing.assert_array_equal(st["displacement"], err.result.displacement)
+    assert st["converged"] is False
+
+
+def test_vtu_output(tmp_path):
+    meshio = pytest.importorskip("meshio")
+    mesh = box_mesh((2, 2, 2), size=(H, H, H))
+    X = mesh.nodes
+    planes = [RigidPlane((0, 0, 0), (0, 0, 1)), RigidPlane((0, 0, H), (0, 0, -1), (0, 0, -2.0))]
+    r = solve(
+        Problem(
+            mesh,
+            {0: NeoHookean.from_E_nu(E_KPA, 0.49)},
+            rollers=_symmetry_rollers(X),
+            planes=planes,
+        ),
+        steps=2,
+    )
+    write_vtu(tmp_path / "out.vtu", mesh, r)
+    back = meshio.read(tmp_path / "out.vtu")
+    np.testing.assert_allclose(back.point_data["displacement"], r.displacement)
+    assert back.cells[0].data.shape == (mesh.n_tets, 4)
+    assert r.history and all("iterations" in h for h in r.history)
+
+
+def test_linear_solvers_agree():
+    mesh = box_mesh((2, 2, 3), size=(H, H, H))
+    X = mesh.nodes
+    bot, top = np.flatnonzero(X[:, 2] < 1e-9), np.flatnonzero(X[:, 2] > H - 1e-9)
+    pr = Problem(
+        mesh,
+        {0: NeoHookean.from_E_nu(E_KPA, 0.49)},
+        fixed=bot,
+        forces=(top, np.tile([1e-4, 0.0, 0.0], (len(top), 1))),
+    )
+    ref = solve(pr, steps=1, linear="scipy").displacement
+    np.testing.assert_allclose(
+        solve(pr, steps=1, linear="cg").displacement, ref, atol=1e-6 * np.abs(ref).max()
+    )
+    try:
+        import pypardiso  # noqa: F401
+    except Exception:
+        return
+    np.testing.assert_allclose(
+        solve(pr, steps=1, linear="pardiso").displacement, ref, atol=1e-8 * np.abs(ref).max()
+    )
