@@ -270,8 +270,13 @@ class _System:
         self.h = np.asarray(mesh.edge_length)
         self.force_scale = float(self.mu.max() * self.L**2)
 
-    def evaluate(self, u, load, tangent=True):
-        """Energy, residual (n, 3) mN, matrix parts, and per-element/nodal state."""
+    def evaluate(self, u, load, tangent=True, Jbar=None):
+        """Energy, residual (n, 3) mN, matrix parts, and per-element/nodal state.
+
+        With ``Jbar`` (n,) (nodal formulation only) the volumetric pressure and stiffness are
+        taken from these independent nodal volume ratios (mixed Newton): ``rm`` is then the
+        mixed residual and ``rc`` = v_a(u) − V_a·Jbar the volume mismatch, while ``r``,
+        ``energy``, ``pe`` stay those of the displacement formulation."""
         x = self.X + u
         F = deformation_gradient(x, self.tets, self.dN)
         J = np.linalg.det(F)
@@ -289,11 +294,24 @@ class _System:
             pa = dU / self.Va
             pe = pa[self.tets].mean(axis=1)
             out["Ja"], out["pa"] = Ja, pa
+            if Jbar is not None:
+                if not (Jbar > 0).all():
+                    out["valid"] = False
+                    return out
+                _, dUm, d2U = volumetric_part(Jbar, self.wq, self.wl)
+                pem = (dUm / self.Va)[self.tets].mean(axis=1)
+                out["rc"] = self.Va * (Ja - Jbar)
         else:
             U, dU, d2U = volumetric_part(J, self.V * self.kq, self.V * self.kl)
             pe = dU / self.V
             out["Ja"] = self.pattern.nodal(v) / self.pattern.nodal(self.V)
-        fp, Kp, g = pressure_kernels(pe, v, h, tangent)
+        if Jbar is not None and self.nodal:
+            fpm, Kp, g = pressure_kernels(pem, v, h, tangent)
+            fp = pressure_kernels(pe, v, h, False)[0]
+            out["rm"] = self.pattern.vector(f + fpm) - load * self.fext
+            out["d2U"] = d2U
+        else:
+            fp, Kp, g = pressure_kernels(pe, v, h, tangent)
         fint = self.pattern.vector(f + fp)
         r = fint - load * self.fext
         energy = W.sum() + U.sum() - load * np.sum(self.fext * u)
@@ -522,6 +540,7 @@ def solve(
     linear: str = "auto",
     line_search: bool = True,
     predictor: bool = True,
+    mixed: bool = True,
     progress: Callable[[dict], None] | None = None,
     checkpoint: str | os.PathLike | None = None,
 ) -> Result:
@@ -549,6 +568,16 @@ def solve(
         Backtrack when an element would invert or the residual grows a thousandfold.
     predictor : bool
         Start each step from the last increment extrapolated to the new load.
+    mixed : bool
+        Nodal formulation only: Newton on displacements *and* independent nodal volume
+        ratios J̄ (pressure p = U'(J̄)/V), i.e. the augmented system with its second block
+        row's residual v(u) − V·J̄ kept instead of p recomputed from u each iterate.  Same
+        solution (the step converges only when the displacement formulation's residual is
+        below ``tol`` too) but far fewer iterations at ν ≥ 0.499: the linearized volume
+        error of a large step no longer becomes a κ-sized pressure.  With it, tensile contact
+        nodes are released after every iteration (semi-smooth active set) until a released
+        node re-enters, then only near equilibrium.  ``False``: displacement-only Newton and
+        the conservative release (the earlier behaviour, kept for comparison).
     progress : callable(dict) or None
         Called with each step's history entry.
     checkpoint : path or None
@@ -580,6 +609,8 @@ def solve(
     dload = 1.0 / steps
     attempts = 0
     u_prev, dload_prev = None, 0.0
+    Jb = np.ones(n) if (mixed and s.nodal) else None
+    mixed_ok = Jb is not None
     ev_conv = s.evaluate(u, 0.0, tangent=False)
     gap_tol = 1e-6 * s.h  # (n,) mm: penetration allowed at inactive nodes
 
@@ -607,21 +638,36 @@ def solve(
             new.append(a)
         return new, changed
 
-    def step(load_new, u0, act0, u_pred=None):
+    def mev(e):
+        """The residual Newton linearizes: the mixed one when the pressure is independent."""
+        return {**e, "r": e["rm"]} if "rm" in e else e
+
+    def step(load_new, u0, act0, u_pred=None, Jb0=None):
         u_ = u0.copy() if u_pred is None else u_pred.copy()
+        Jb = None if Jb0 is None else Jb0.copy()
         act = [a.copy() for a in act0]
         act, changed0 = update_active(u_, load_new, act, None, 1.0, touch=True)
+        # semi-smooth active set: tensile contact nodes are released after every iteration
+        # (the mixed Newton's reactions are meaningful early), until a released node comes
+        # back; from then on only near equilibrium, which stops the set from cycling
+        cautious = not mixed_ok
+        released = [np.zeros(n, bool) for _ in act]
         residuals, energies = [], []
         e0 = None
-        ev = s.evaluate(u_, load_new, tangent=True)
-        if not ev["valid"] and u_pred is not None:  # extrapolation went too far: restart
-            u_ = u0.copy()
-            ev = s.evaluate(u_, load_new, tangent=True)
+        ev = s.evaluate(u_, load_new, tangent=True, Jbar=Jb)
+        if not ev["valid"] and u_pred is not None:  # extrapolation went too far: shorten it
+            for w in (0.5, 0.0):
+                u_ = u0 + w * (u_pred - u0)
+                ev = s.evaluate(u_, load_new, tangent=True, Jbar=Jb)
+                if ev["valid"]:
+                    break
+            act = [a.copy() for a in act0]
+            act, changed0 = update_active(u_, load_new, act, None, 1.0, touch=True)
         if not ev["valid"]:
             raise _StepFailed("inverted element at the start of the step")
         for it in range(max_iter):
             R, rot, c, tgt = cons.build(act, load_new, u_)
-            loc = _rotate(ev, R, rot, pat)
+            loc = _rotate(mev(ev), R, rot, pat)
             uloc = np.einsum("nij,nj->ni", R, u_) if rot.any() else u_
             delta = np.where(c, tgt - uloc, 0.0)
             free = ~c
@@ -630,16 +676,20 @@ def solve(
                 np.linalg.norm(ev["fint"]), np.linalg.norm(load_new * s.fext), 1e-12 * s.force_scale
             )
             fr = np.linalg.norm(rfree) / ref
+            if Jb is not None:  # the displacement formulation's residual must converge too
+                rp = np.einsum("nij,nj->ni", R, ev["r"]) if rot.any() else ev["r"]
+                frp = np.linalg.norm(np.where(free, rp, 0.0)) / ref
+                fr = max(fr, frp)
             residuals.append(float(fr))
             if not np.isfinite(fr) or fr > 1e8:
                 raise _StepFailed(f"residual diverged ({fr:.3g})")
             cons_max = np.abs(delta).max() if delta.size else 0.0
             e_ok = not energies or energies[-1] <= energy_tol
             if fr <= tol and cons_max <= 1e-10 * s.L and e_ok and (it > 0 or changed0 is False):
-                return u_, act, ev, it, residuals, energies
+                return u_, act, ev, it, residuals, energies, Jb
             if "Kb" not in ev:
-                ev = s.evaluate(u_, load_new, tangent=True)
-                loc = _rotate(ev, R, rot, pat)
+                ev = s.evaluate(u_, load_new, tangent=True, Jbar=Jb)
+                loc = _rotate(mev(ev), R, rot, pat)
             data = pat.csr_data(loc["Kb"], loc.get("Bb"), ev.get("Dinv"))
             cu = np.zeros(pat.size, bool)
             cu[: 3 * n] = c.ravel()
@@ -647,6 +697,8 @@ def solve(
             dvec[: 3 * n] = delta.ravel()
             rhs = np.zeros(pat.size)
             rhs[: 3 * n] = -loc["r"].ravel()
+            if Jb is not None:
+                rhs[3 * n :] = -ev["rc"]
             if cons_max > 0:
                 rhs -= pat.sym_matvec(data, dvec)
             scale = float(np.mean(np.abs(data[pat.diag[: 3 * n]])))
@@ -661,6 +713,16 @@ def solve(
             dloc = xsol[: 3 * n].reshape(n, 3)
             du = np.einsum("nji,nj->ni", R, dloc) if rot.any() else dloc
             s0 = float(np.sum(np.where(free, dloc * loc["r"], 0.0)))
+            dJb = None
+            if Jb is not None:
+                # pressure increment from the second block row B Δu − D⁻¹ Δp = −r_c (solver
+                # independent: CG back-ends return Δu only); Δ J̄ = D⁻¹ Δp / V_a
+                z = np.zeros(pat.size)
+                z[: 3 * n] = xsol[: 3 * n]
+                Dinv = ev["Dinv"]
+                dp = (pat.sym_matvec(datac, z)[3 * n :] - rhs[3 * n :]) / Dinv
+                dJb = Dinv * dp / s.Va
+                s0 += float(dp @ ev["rc"])
             en = abs(s0)
             # reference: the largest so far in the step, at least the work of a residual at
             # tolerance over the body size (so a step that starts converged stays converged)
@@ -681,9 +743,13 @@ def solve(
                 if hit.any():
                     eta = min(eta, float(np.min((lim[hit] - g0[hit]) / dg[hit])))
             eta = max(eta, 0.05)
+
+            def jb(t, Jb=Jb, dJb=dJb):
+                return None if Jb is None else Jb + t * dJb
+
             while True:
                 ut = u_ + eta * du
-                evt = s.evaluate(ut, load_new, tangent=False)
+                evt = s.evaluate(ut, load_new, tangent=False, Jbar=jb(eta))
                 if evt["valid"]:
                     break
                 eta *= 0.5
@@ -697,6 +763,7 @@ def solve(
                 # at first (second-order volume error times κ) yet converge quadratically, so a
                 # full step is kept unless the residual blows up; then halve it.
                 def rnorm(e, R=R, rot=rot, free=free):
+                    e = mev(e)
                     rr = np.einsum("nij,nj->ni", R, e["r"]) if rot.any() else e["r"]
                     return np.linalg.norm(np.where(free, rr, 0.0))
 
@@ -704,16 +771,26 @@ def solve(
                 for _ in range(4):
                     if rnorm(evt) <= 1e3 * r_now:
                         break
-                    evn = s.evaluate(u_ + 0.5 * eta * du, load_new, tangent=False)
+                    evn = s.evaluate(
+                        u_ + 0.5 * eta * du, load_new, tangent=False, Jbar=jb(0.5 * eta)
+                    )
                     if not evn["valid"]:
                         break
                     eta, evt = 0.5 * eta, evn
             u_ = u_ + eta * du
+            Jb = jb(eta)
             ev = evt
             # release tensile contact nodes only near equilibrium, where reactions mean
             # something (releasing on early iterates makes the set flip-flop)
-            r_new = np.linalg.norm(np.where(free, _rotate(ev, R, rot, pat)["r"], 0.0)) / ref
-            act, changed = update_active(u_, load_new, act, ev["r"], ref, release=r_new < 1e-3)
+            r_new = np.linalg.norm(np.where(free, _rotate(mev(ev), R, rot, pat)["r"], 0.0)) / ref
+            act_old = act
+            act, changed = update_active(
+                u_, load_new, act, mev(ev)["r"], ref, release=not cautious or r_new < 1e-3
+            )
+            for a, b, rl in zip(act, act_old, released, strict=True):
+                if (a & ~b & rl).any():
+                    cautious = True  # a released node came back: the set cycles
+                rl |= b & ~a
             if it >= 8 and min(residuals[-4:]) > 0.5 * max(residuals[-8:-4]):
                 raise _StepFailed("Newton stagnates")
             if changed:
@@ -749,7 +826,9 @@ def solve(
             pred = None
             if predictor and u_prev is not None and dload_prev > 0:
                 pred = u + (dload / dload_prev) * (u - u_prev)
-            u_new, act_new, ev_new, its, res, ens = step(load + dload, u, active, pred)
+            # (the independent nodal volumes start from the last converged ones: the
+            # extrapolated displacement's second-order volume error then costs no pressure)
+            u_new, act_new, ev_new, its, res, ens, Jb_new = step(load + dload, u, active, pred, Jb)
         except _StepFailed as e:
             entry = dict(
                 load=load + dload,
@@ -767,7 +846,7 @@ def solve(
                 fail(f"step size fell below min_dload={min_dload} ({e})")
             continue
         u_prev, dload_prev = u, dload
-        u, active, ev_conv = u_new, act_new, ev_new
+        u, active, ev_conv, Jb = u_new, act_new, ev_new, Jb_new
         load = load + dload
         entry = dict(
             load=load,

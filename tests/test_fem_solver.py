@@ -114,13 +114,68 @@ def test_newton_converges_quadratically():
         fixed=bot,
         forces=(top, np.tile([2e-4, 0.0, -3e-4], (len(top), 1))),
     )  # N, shear + push
-    r = solve(pr, steps=1, tol=1e-12, energy_tol=1e-20, max_iter=12)
+    # the displacement-only Newton (mixed=False); the mixed default is tested below
+    r = solve(pr, steps=1, tol=1e-12, energy_tol=1e-20, max_iter=12, mixed=False)
     res = np.array(r.history[0]["residuals"])
     # quadratic: r_{k+1} <= C r_k² once r_k is small (and above the round-off floor)
     pairs = [(a, b) for a, b in zip(res[:-1], res[1:], strict=True) if 1e-10 < a < 1e-2]
     assert len(pairs) >= 2
     assert all(b <= 10 * a * a for a, b in pairs)
     assert np.log(pairs[-1][1] / pairs[-1][0]) / np.log(pairs[-2][1] / pairs[-2][0]) > 1.8
+
+
+def test_mixed_newton_converges_quadratically_in_fewer_iterations():
+    mesh = box_mesh((3, 3, 3), size=(H, H, H))
+    X = mesh.nodes
+    top = np.flatnonzero(X[:, 2] > H - 1e-9)
+    bot = np.flatnonzero(X[:, 2] < 1e-9)
+    pr = Problem(
+        mesh,
+        {0: NeoHookean.from_E_nu(E_KPA, 0.49)},
+        fixed=bot,
+        forces=(top, np.tile([2e-3, 0.0, -3e-3], (len(top), 1))),
+    )  # N: ten times the load above, so that more iterates lie in the quadratic range
+    kw = dict(steps=1, tol=1e-12, energy_tol=1e-20, max_iter=12)
+    r = solve(pr, **kw)
+    res = np.array(r.history[0]["residuals"])
+    pairs = [(a, b) for a, b in zip(res[:-1], res[1:], strict=True) if 1e-10 < a < 1e-2]
+    assert len(pairs) >= 2
+    assert all(b <= 10 * a * a for a, b in pairs)
+    assert len(r.history) == 1  # one step; the displacement-only Newton has to cut it
+    rd = solve(pr, **kw, mixed=False)
+    assert len(rd.history) > 1 and rd.history[0]["iterations"] is None
+    np.testing.assert_allclose(r.displacement, rd.displacement, atol=1e-9 * H)
+
+
+def test_plate_compression_newton_iteration_budget():
+    """Regression guard for the mixed Newton + semi-smooth contact set: a half-ellipsoid
+    compressed to 50 % at ν = 0.499 took 21 steps / 148 factorizations with the
+    displacement Newton and ring-by-ring contact growth, 6 steps / 27 now."""
+    mesh = half_ellipsoid_mesh((30.0, 40.0, 25.0), n=3)
+    X = mesh.nodes
+    h = 25.0
+    planes = [
+        RigidPlane((0, 0, -h), (0, 0, 1), (0, 0, h / 2), name="support"),
+        RigidPlane((0, 0, h), (0, 0, -1), (0, 0, -h / 2), name="paddle"),
+    ]
+    pr = Problem(
+        mesh,
+        {0: NeoHookean.from_E_nu(E_KPA, 0.499)},
+        rollers=[(np.flatnonzero(X[:, 0] < 1e-9), (1, 0, 0))],
+        planes=planes,
+    )
+    r = solve(pr)
+    its = sum(e["iterations"] or 0 for e in r.history)
+    assert its <= 40 and r.history[-1]["factorizations"] <= 40
+    assert sum(e["iterations"] is None for e in r.history) <= 1  # at most one cut step
+    rd = solve(pr, mixed=False)  # same solution as the displacement Newton
+    assert r.plane_forces[1][2] == pytest.approx(rd.plane_forces[1][2], rel=1e-8)
+    # nothing holds the body in y (frictionless plates, x-rollers): compare up to that shift
+    d, dd = r.displacement.copy(), rd.displacement.copy()
+    d[:, 1] -= d[:, 1].mean()
+    dd[:, 1] -= dd[:, 1].mean()
+    np.testing.assert_allclose(d, dd, atol=1e-7 * h)
+    np.testing.assert_array_equal(r.contact_nodes, rd.contact_nodes)
 
 
 def test_volume_is_preserved_at_nu_04999_under_50_percent_compression():
