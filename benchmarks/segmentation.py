@@ -30,12 +30,21 @@ SUBJECTS = (
     ("small_dense", 300.0, 0.35, 11),
     ("medium", 600.0, 0.20, 12),
     ("large_fatty", 900.0, 0.10, 13),
+    ("small_very_dense", 250.0, 0.50, 14),
+    ("xlarge_fatty", 1500.0, 0.08, 15),
 )
 
 #: Variants run on the medium subject: name -> SegmentParams overrides.
 VARIANTS = {
-    "seed_threshold_isodata": {"threshold_rule": "isodata"},
-    "seed_scatter_minimum": {"scatter_quantile": 0.0},
+    "seed_threshold_isodata": {"threshold_rule": "isodata", "fgt_split": "quantile"},
+    "seed_scatter_ring_quantile": {"scatter_method": "seed"},
+    "seed_scatter_minimum": {"scatter_method": "seed", "scatter_quantile": 0.0},
+    "previous_default": {
+        "scatter_method": "seed",
+        "threshold_rule": "adipose_mode",
+        "threshold_k": 4.0,
+        "fgt_split": "quantile",
+    },
     "no_scatter_correction": {"scatter": False},
     "denoise_0": {"denoise_iterations": 0},
     "no_ellipse_no_ladder_no_volumetric": {
@@ -44,6 +53,7 @@ VARIANTS = {
         "volumetric": False,
     },
     "fgt_split_value": {"fgt_split": "value"},
+    "fgt_split_quantile": {"fgt_split": "quantile"},
 }
 
 
@@ -71,6 +81,8 @@ def run_subject(name, volume_ml, gf, seed, overrides=None, ct_seed=1):
         "glandular_fraction": ev["glandular_fraction"],
         "volume_fraction": ev["volume_fraction"],
         "scatter_coeffs_mm": rec["scatter_correction"]["coeffs_mm"],
+        "adipose_level": rec["scatter_correction"]["adipose_level"],
+        "glandular_level": rec["threshold_signal"].get("glandular_level"),
         "true_cupping_coeffs_mm": _true_cupping(ct),
         "threshold_applied_median": sorted(rec["threshold_signal"]["applied"])[
             len(rec["threshold_signal"]["applied"]) // 2

@@ -43,6 +43,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ._io import _json_default, _umask
 from .version import __version__
 
 __all__ = [
@@ -429,18 +430,9 @@ def write_ct(volume: CTVolume, path: str | Path) -> Path:
     os.close(fd)
     try:
         sitk.WriteImage(image, tmp, useCompression=suffix != ".nii")
+        os.chmod(tmp, 0o666 & ~_umask())  # as a plain open() would, not mkstemp's 0600
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
     return path
-
-
-def _json_default(obj):
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, Path):
-        return str(obj)
-    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")

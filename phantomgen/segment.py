@@ -10,12 +10,15 @@ step                    function                             seed parameter
 noise reduction         :func:`denoise_pde`                  0 / 10 / 40 iterations
 breast mask             :func:`breast_mask`                  threshold 8000, opening disk 20,
                                                              Otsu
-scatter correction      :func:`scatter_correction`           radial minimum, 2nd-degree fit
-                                                             per slice, averaged, subtracted
+scatter correction      :func:`adipose_cupping_fit`          radial minimum, 2nd-degree fit
+                        (ours, default),                     per slice, averaged, subtracted
+                        :func:`scatter_correction` (seed)
 skin mask               :func:`skin_mask`                    local std, ball 6, normalised,
                                                              0.1, dilation disk 6
 histogram classifier    :func:`threshold_signal`,            centre iteration, 7-point moving
                         :func:`classify_slices`              average, 2nd-degree fit, first 60
+                                                             (ours, default: adipose level
+                                                             plus noise / glandular margin)
 skin definition         :func:`define_skin`                  non-adipose inside the skin mask
 islands and bridging    :func:`remove_small_islands`,        5 pixels; ``bwmorph`` bridge
                         :func:`bridge`
@@ -76,6 +79,7 @@ __all__ = [
     "SEED_SPACING_MM",
     "SegmentParams",
     "SegmentResult",
+    "adipose_cupping_fit",
     "breast_mask",
     "bridge",
     "classify_slices",
@@ -107,6 +111,9 @@ SEED_SPACING_MM: tuple[float, float, float] = (0.25, 0.25, 0.5)
 LADDER_ANGLES_DEG: tuple[float, ...] = tuple(float(a) for a in range(-85, 86, 10))
 
 Progress = Callable[[str, int, int], None]
+
+#: Threshold rules of :func:`threshold_signal`.
+_RULES = ("isodata", "adipose_mode", "adipose_fit")
 
 
 # --------------------------------------------------------------------------- helpers
@@ -238,7 +245,13 @@ class SegmentParams:
     breast_opening_px : float
         Radius of the disk opening the breast mask (seed: 20).
     scatter : bool
-        Apply :func:`scatter_correction`.
+        Apply a scatter (cupping) correction.
+    scatter_method : {"adipose_fit", "seed"}
+        ``"adipose_fit"`` (ours, default): :func:`adipose_cupping_fit`, the radial
+        profile fitted to the voxels classified adipose in ``scatter_rounds`` rounds;
+        ``"seed"``: :func:`scatter_correction`, the seed's ring statistic per slice.
+    scatter_rounds : int
+        Classify / refit rounds of :func:`adipose_cupping_fit` (ours: 3).
     scatter_margin_px : float
         Ring samples closer than this to the air are skipped (ours: 8, the skin and
         its blur).
@@ -250,11 +263,22 @@ class SegmentParams:
     skin_rim_px : float
         Breast-mask pixels within this distance of the air that the classifier
         calls adipose are skin (ours: 2; the partial-volume rim).
-    threshold_rule : {"isodata", "adipose_mode"}
-        Per-slice threshold: the seed's centre iteration, or (ours) the adipose
-        peak plus ``threshold_k`` residual noise sigmas.
+    threshold_rule : {"adipose_fit", "isodata", "adipose_mode"}
+        Per-slice threshold: ``"adipose_fit"`` (ours, default) the adipose level
+        ``A`` of :func:`adipose_cupping_fit` plus the larger of ``threshold_k``
+        residual noise sigmas of the slice and ``threshold_fraction`` of the
+        glandular contrast ``G − A``; ``"isodata"`` the seed's centre iteration;
+        ``"adipose_mode"`` (ours, earlier) each slice's adipose peak plus
+        ``threshold_k`` sigmas.
     threshold_k : float
-        For ``"adipose_mode"``.
+        Noise sigmas above the adipose level (3; 4 for ``"adipose_mode"`` was the
+        earlier default).
+    threshold_fraction : float
+        Glandular fraction at which a voxel becomes FGT: 0.125, halfway between
+        adipose and the seed's lowest FGT class (25 %).
+    glandular_quantile : float
+        ``G`` is this quantile of the corrected breast (less skin mask) values:
+        the brightest voxels are fully glandular (0.995).
     moving_average, keep_first : int
         Slices (at the seed's 500 µm): 7-point moving average; the first 60
         slices from the chest wall take the moving average, the rest the fit.
@@ -276,9 +300,11 @@ class SegmentParams:
     volumetric_islands : bool
         Remove islands under ``island_min_px`` in the other planes too (ours:
         False; measured to cost FGT Dice, see docs).
-    fgt_split : {"quantile", "value"}
-        Four segments of the FGT histogram by equal counts, or by equal widths of
-        value between its 0.5 and 99.5 percentiles.
+    fgt_split : {"level", "quantile", "value"}
+        FGT classes from each voxel's glandular fraction between the adipose and
+        glandular levels (``"level"``, default: the class mix follows the data), or
+        the seed's four histogram segments by equal counts / equal value widths
+        (see :func:`fgt_levels`).
     fgt_segment_levels : (4,) int
         Label of each segment (seed: 25, 25, 75, 100 % -> 3, 3, 4, 5).
     surfaces : bool
@@ -295,14 +321,18 @@ class SegmentParams:
     breast_prethreshold: float = 8000.0
     breast_opening_px: float = 20.0
     scatter: bool = True
+    scatter_method: str = "adipose_fit"
+    scatter_rounds: int = 3
     scatter_margin_px: float = 8.0
     scatter_quantile: float = 0.02
     skin_std_radius_px: float = 6.0
     skin_std_threshold: float = 0.1
     skin_dilation_px: float = 6.0
     skin_rim_px: float = 2.0
-    threshold_rule: str = "adipose_mode"
-    threshold_k: float = 4.0
+    threshold_rule: str = "adipose_fit"
+    threshold_k: float = 3.0
+    threshold_fraction: float = 0.125
+    glandular_quantile: float = 0.995
     moving_average: int = 7
     keep_first: int = 60
     poly_degree: int = 2
@@ -319,19 +349,23 @@ class SegmentParams:
     volumetric_eccentricity: float = 0.85
     volumetric_ladder_px: float = 3.0
     volumetric_islands: bool = False
-    fgt_split: str = "quantile"
+    fgt_split: str = "level"
     fgt_segment_levels: tuple[int, int, int, int] = (3, 3, 4, 5)
     surfaces: bool = True
     surface_voxel_mm: float = 0.5
     subdivision_iterations: int = 0
 
     def __post_init__(self):
-        if self.threshold_rule not in ("isodata", "adipose_mode"):
+        if self.threshold_rule not in _RULES:
+            raise ValueError(f"threshold_rule must be one of {_RULES}, got {self.threshold_rule!r}")
+        if self.scatter_method not in ("adipose_fit", "seed"):
             raise ValueError(
-                f"threshold_rule must be 'isodata' or 'adipose_mode', got {self.threshold_rule!r}"
+                f"scatter_method must be 'adipose_fit' or 'seed', got {self.scatter_method!r}"
             )
-        if self.fgt_split not in ("quantile", "value"):
-            raise ValueError(f"fgt_split must be 'quantile' or 'value', got {self.fgt_split!r}")
+        if self.fgt_split not in ("quantile", "value", "level"):
+            raise ValueError(
+                f"fgt_split must be 'quantile', 'value' or 'level', got {self.fgt_split!r}"
+            )
         if int(self.denoise_iterations) < 0:
             raise ValueError(f"denoise_iterations must be >= 0, got {self.denoise_iterations}")
         lv = tuple(int(v) for v in self.fgt_segment_levels)
@@ -766,17 +800,7 @@ def scatter_correction(
     v = _last(values, slice_axis)
     b = _last(breast, slice_axis)
     n0, n1, ns = v.shape
-    cnt = b.sum(axis=(0, 1)).astype(np.float64)
-    u = sp[0] * np.arange(n0, dtype=np.float64)
-    w_ = sp[1] * np.arange(n1, dtype=np.float64)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        cu = np.einsum("ijk,i->k", b, u, dtype=np.float64) / cnt
-        cv = np.einsum("ijk,j->k", b, w_, dtype=np.float64) / cnt
-    cu = np.nan_to_num(cu)
-    cv = np.nan_to_num(cv)
-    r = np.sqrt(
-        (u[:, None, None] - cu[None, None, :]) ** 2 + (w_[None, :, None] - cv[None, None, :]) ** 2
-    ).astype(np.float32)
+    r, cu, cv = _radius_map(b, sp)
     seed_pix = math.sqrt(SEED_SPACING_MM[0] * SEED_SPACING_MM[1])
     bin_mm = bin_px * seed_pix
     edge_d = _inplane_edt(b, sp) if depth_mm is None else _last(depth_mm, slice_axis)
@@ -866,6 +890,190 @@ def group_quantile(keys: np.ndarray, x: np.ndarray, q: float):
     return ks[start], x[order[pick]], counts
 
 
+def _radius_map(
+    breast_last: np.ndarray, spacing_plane
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """In-plane distance (mm, float32) of every pixel to its slice's breast-mask centroid.
+
+    ``breast_last`` is (n0, n1, n_slices).  Returns ``r, cu, cv`` (centroids in mm
+    along axes 0 and 1; 0 for a slice without breast).
+    """
+    n0, n1, _ = breast_last.shape
+    cnt = breast_last.sum(axis=(0, 1)).astype(np.float64)
+    u = spacing_plane[0] * np.arange(n0, dtype=np.float64)
+    w_ = spacing_plane[1] * np.arange(n1, dtype=np.float64)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        cu = np.einsum("ijk,i->k", breast_last, u, dtype=np.float64) / cnt
+        cv = np.einsum("ijk,j->k", breast_last, w_, dtype=np.float64) / cnt
+    cu = np.nan_to_num(cu)
+    cv = np.nan_to_num(cv)
+    r = np.sqrt(
+        (u[:, None, None] - cu[None, None, :]) ** 2 + (w_[None, :, None] - cv[None, None, :]) ** 2
+    ).astype(np.float32)
+    return r, cu, cv
+
+
+def _lowest_peak(x: np.ndarray, smooth: float = 3.0, frac: float = 0.1) -> float:
+    """The lowest local maximum of the 1-unit histogram of ``x`` (smoothed by a Gaussian of
+    ``smooth`` units) that holds at least ``frac`` of the highest; the adipose peak."""
+    x = np.asarray(x, dtype=np.float64)
+    lo, hi = np.percentile(x, [0.05, 99.95])
+    nb = int(np.ceil(hi - lo)) + 1
+    h = np.bincount(np.clip(np.floor(x - lo).astype(np.int64), 0, nb - 1), minlength=nb)
+    h = ndimage.gaussian_filter1d(h.astype(np.float64), smooth, mode="constant")
+    pk = (h >= np.roll(h, 1)) & (h > np.roll(h, -1)) & (h >= frac * h.max())
+    return float(lo + (int(np.argmax(pk)) if pk.any() else int(np.argmax(h))) + 0.5)
+
+
+def _lower_sigma(dev: np.ndarray, s: np.ndarray, ns: int, floor: float = 1.0) -> np.ndarray:
+    """Per-slice spread below the adipose level, ``sqrt(mean(dev² | dev < 0))`` (slice ``s``).
+
+    Slices without such voxels take the nearest slice's value; at least ``floor``.
+    """
+    left = dev < 0
+    nl = np.bincount(s[left], minlength=ns)
+    ss = np.bincount(s[left], weights=dev[left] ** 2, minlength=ns)
+    good = nl >= 20
+    if not good.any():
+        return np.full(ns, max(float(np.sqrt(np.mean(dev**2))) if dev.size else floor, floor))
+    sig = np.sqrt(ss / np.maximum(nl, 1))
+    idx = np.arange(ns)
+    return np.maximum(np.interp(idx, idx[good], sig[good]), floor)
+
+
+def adipose_cupping_fit(
+    values: np.ndarray,
+    breast: np.ndarray,
+    *,
+    spacing_mm=SEED_SPACING_MM,
+    slice_axis: int = 2,
+    exclude: np.ndarray | None = None,
+    depth_mm: np.ndarray | None = None,
+    margin_px: float = 8.0,
+    degree: int = 2,
+    rounds: int = 3,
+    k_select: float = 2.0,
+    bin_px: float = 4.0,
+    init_quantile: float = 0.02,
+    stride: int = 2,
+    min_ring: int = 100,
+) -> tuple[np.ndarray, dict]:
+    """Cupping profile and adipose level fitted to the voxels classified adipose (ours).
+
+    The seed's correction (:func:`scatter_correction`) fits the radial profile to the
+    minimum of every ring; in a dense breast the central rings hold little adipose and
+    their low statistic is gland, so the profile is wrong where it matters.  Here the
+    profile is fitted, in rounds, only to voxels currently classified adipose, which
+    exist in every ring once the slices are pooled (subcutaneous fat of the anterior,
+    small slices lies at small radii; retromammary and subcutaneous fat at large ones):
+
+    0. start: the ``init_quantile`` quantile of each ring of ``bin_px`` seed pixels,
+       all slices pooled (the profile is common to all slices, as in the seed, which
+       applies one averaged polynomial to every slice), a ``degree`` polynomial
+       ``P(r)`` fitted weighted by ring counts with three lower-envelope reweightings
+       (rings more than 2 MADs above the fit dropped);
+    1. residuals ``e = v − P(r)``; their adipose mode ``m`` is the lowest peak of the
+       pooled histogram (1-unit bins smoothed over 3 units, >= 10 % of the highest);
+       the adipose noise of slice ``s`` is the spread below it,
+       ``σ_s = sqrt(mean((e − m)² | e < m))``;
+    2. adipose-classified: ``−4 σ_s < e − m < k_select σ_s`` (``k_select`` = 2: a
+       strict cut, FGT stays out; the median of a normal cut at +2σ is off by 0.03σ);
+    3. refit ``P`` to the median of the adipose-classified voxels of each pooled
+       ring, weighted by their count (rings under ``min_ring`` voxels dropped);
+       repeat 1–3 ``rounds`` times.
+
+    The adipose level is the mode of the corrected adipose-classified voxels and
+    ``σ_s`` (recomputed about it on the corrected volume) is the residual noise after
+    denoising, from which :func:`threshold_signal` (``rule="adipose_fit"``) sets the
+    threshold.  Only voxels of ``breast`` deeper than ``margin_px`` seed pixels
+    (``depth_mm``) and not in ``exclude`` (the skin mask) are used, every
+    ``stride``-th in each in-plane axis (the denoised noise is correlated anyway).
+    We subtract ``P(r) − P(0)`` on breast voxels, as :func:`scatter_correction`.
+
+    Returns
+    -------
+    corrected : (n0, n1, n2) float32
+    info : dict
+        ``coeffs_mm`` (highest power first, constant included), ``adipose_level``,
+        ``adipose_sigma`` (per slice), ``rounds`` (per round: coefficients, mode,
+        adipose voxel count), ``radius_mm`` / ``profile`` (ring medians of the last
+        round), ``centre_mm``.
+    """
+    sp_all = np.asarray(spacing_mm, dtype=np.float64)
+    sp = tuple(sp_all[_plane_axes(slice_axis)])
+    v = _last(values, slice_axis)
+    b = _last(breast, slice_axis)
+    ns = v.shape[2]
+    r, cu, cv = _radius_map(b, sp)
+    seed_pix = math.sqrt(SEED_SPACING_MM[0] * SEED_SPACING_MM[1])
+    bin_mm = bin_px * seed_pix
+    edge_d = _inplane_edt(b, sp) if depth_mm is None else _last(depth_mm, slice_axis)
+    ok = b & (edge_d > margin_px * seed_pix)
+    if exclude is not None:
+        ok &= ~_last(exclude, slice_axis)
+    st = max(1, int(stride))
+    ok_s = ok[::st, ::st, :]
+    x = v[::st, ::st, :][ok_s].astype(np.float64)
+    rr = r[::st, ::st, :][ok_s].astype(np.float64)
+    s = _slice_index(ok_s.shape)[ok_s]
+    info: dict = {"centre_mm": [[float(a), float(c)] for a, c in zip(cu, cv, strict=True)]}
+    if x.size < 10 * (degree + 1):
+        info.update(coeffs_mm=None, adipose_level=None, adipose_sigma=None, rounds=[])
+        return np.moveaxis(v.astype(np.float32), 2, slice_axis).copy(), info
+    key = (rr / bin_mm).astype(np.int64)
+
+    def fit(keys_, stat_, cnt_, robust):
+        rc = (keys_ + 0.5) * bin_mm
+        w = cnt_.astype(np.float64)
+        c = np.polyfit(rc, stat_, degree, w=np.sqrt(w))
+        for _ in range(3 if robust else 0):  # lower envelope: drop rings far above the fit
+            res = stat_ - np.polyval(c, rc)
+            mad = 1.4826 * np.median(np.abs(res)) + 1e-9
+            keep = res <= 2.0 * mad
+            if keep.sum() <= degree + 1:
+                break
+            c = np.polyfit(rc[keep], stat_[keep], degree, w=np.sqrt(w[keep]))
+        return c
+
+    uq, q0, n_q = group_quantile(key, x, init_quantile)
+    coef = fit(uq, q0, n_q, robust=True)
+    hist = [{"coeffs_mm": [float(c) for c in coef], "mode": None, "adipose_voxels": None}]
+    med = uq_m = None
+    for _ in range(int(rounds)):  # classify adipose, refit the profile to it
+        e = x - np.polyval(coef, rr)
+        m = _lowest_peak(e)
+        sig = _lower_sigma(e - m, s, ns)
+        sel = (e - m < k_select * sig[s]) & (e - m > -4.0 * sig[s])
+        uq_m, med, n_m = group_quantile(key[sel], x[sel], 0.5)
+        good = n_m >= min_ring
+        if good.sum() <= degree + 1:
+            break
+        coef = fit(uq_m[good], med[good], n_m[good], robust=False)
+        uq_m, med = uq_m[good], med[good]
+        hist.append(
+            {"coeffs_mm": [float(c) for c in coef], "mode": m, "adipose_voxels": int(sel.sum())}
+        )
+    # the adipose level and noise on the corrected values
+    xc = x - (np.polyval(coef, rr) - coef[-1])
+    e = xc - coef[-1]
+    m = _lowest_peak(e)
+    sig = _lower_sigma(e - m, s, ns)
+    sel = (e - m < k_select * sig[s]) & (e - m > -4.0 * sig[s])
+    level = coef[-1] + _lowest_peak(e[sel]) if sel.sum() > 100 else coef[-1] + m
+    sig = _lower_sigma(xc - level, s, ns)
+    corr = (np.polyval(coef, r) - coef[-1]).astype(np.float32)
+    out = np.where(b, v - corr, v).astype(np.float32)
+    info.update(
+        coeffs_mm=[float(c) for c in coef],
+        adipose_level=float(level),
+        adipose_sigma=[float(a) for a in sig],
+        rounds=hist,
+        radius_mm=[] if uq_m is None else [float((k + 0.5) * bin_mm) for k in uq_m],
+        profile=[] if med is None else [float(a) for a in med],
+    )
+    return np.moveaxis(out, 2, slice_axis), info
+
+
 # --------------------------------------------------------------------------- 4. histogram
 
 
@@ -886,6 +1094,10 @@ def threshold_signal(
     min_voxels: int = 50,
     tol: float = 0.01,
     max_iter: int = 200,
+    adipose_level: float | None = None,
+    adipose_sigma=None,
+    fraction: float = 0.125,
+    glandular_quantile: float = 0.995,
 ) -> dict:
     """Per-slice threshold of the iterative histogram classifier (the seed's Figure 6).
 
@@ -899,7 +1111,13 @@ def threshold_signal(
     breast-wide adipose peak plus one sigma, because in dense slices adipose
     forms no peak of its own) plus ``k_sigma`` times the spread of the values below it (the residual
     noise), a threshold tied to the adipose level rather than to the balance of
-    tissue.  Either raw signal is then smoothed as the seed does: a
+    tissue.  ``rule="adipose_fit"`` (ours, default of :class:`SegmentParams`): the
+    adipose level ``A`` found by :func:`adipose_cupping_fit` plus the larger of
+    ``k_sigma σ_s`` (``adipose_sigma``, the slice's residual noise below ``A``) and
+    ``fraction (G − A)``, with the glandular level ``G`` the ``glandular_quantile``
+    quantile of the region's values: a voxel is FGT when it is at least
+    ``fraction`` glandular (0.125: halfway to the seed's lowest class, FGT25) and
+    clear of the noise.  Any raw signal is then smoothed as the seed does: a
     ``moving_average``-point moving average, a ``degree`` polynomial fitted to it,
     and the first ``keep_first`` slices from the chest wall (index 0) keep the
     moving average, the rest take the fit.
@@ -910,8 +1128,15 @@ def threshold_signal(
     region : (n0, n1, n2) bool
         Voxels whose histogram is used (the breast mask less the skin mask).
     slice_axis : int
-    rule : {"isodata", "adipose_mode"}
+    rule : {"isodata", "adipose_mode", "adipose_fit"}
     k_sigma : float
+    adipose_level : float
+        Required for ``"adipose_fit"``.
+    adipose_sigma : float or (n_slices,) array, optional
+        For ``"adipose_fit"``; default the spread of the values below
+        ``adipose_level`` in each slice.
+    fraction, glandular_quantile : float
+        For ``"adipose_fit"``.
     moving_average, degree, keep_first : int
         Slice counts already scaled to the data.
     min_voxels : int
@@ -980,8 +1205,18 @@ def threshold_signal(
         ss = np.bincount(s[left], weights=dev[left] ** 2, minlength=ns)
         sig = np.sqrt(ss / np.maximum(nl, 1))
         raw = mode + k_sigma * sig
+    elif rule == "adipose_fit":
+        if adipose_level is None:
+            raise ValueError("rule 'adipose_fit' needs adipose_level (see adipose_cupping_fit)")
+        a_lev = float(adipose_level)
+        if adipose_sigma is None:
+            sig = _lower_sigma(x - a_lev, s, ns)
+        else:
+            sig = np.broadcast_to(np.asarray(adipose_sigma, dtype=np.float64), (ns,))
+        g_lev = float(np.quantile(x[:: max(1, x.size // 4_000_000)], glandular_quantile))
+        raw = a_lev + np.maximum(k_sigma * sig, fraction * max(g_lev - a_lev, 0.0))
     else:
-        raise ValueError(f"rule must be 'isodata' or 'adipose_mode', got {rule!r}")
+        raise ValueError(f"rule must be one of {_RULES}, got {rule!r}")
     idx = np.arange(ns)
     raw_f = np.interp(idx, idx[valid], raw[valid])
     ma = _moving_average(raw_f, moving_average)
@@ -991,7 +1226,7 @@ def threshold_signal(
     applied = fit.copy()
     k = min(int(keep_first), ns)
     applied[:k] = ma[:k]
-    return {
+    out = {
         "rule": rule,
         "raw": [float(a) for a in raw_f],
         "smoothed": [float(a) for a in ma],
@@ -999,6 +1234,9 @@ def threshold_signal(
         "applied": [float(a) for a in applied],
         "valid": [bool(a) for a in valid],
     }
+    if rule == "adipose_fit":
+        out.update(adipose_level=a_lev, glandular_level=g_lev, sigma=[float(a) for a in sig])
+    return out
 
 
 def _group_extremes(s, x, ns):
@@ -1451,20 +1689,29 @@ def fgt_levels(
     *,
     method: str = "quantile",
     segment_levels=(3, 3, 4, 5),
+    adipose_level: float | None = None,
+    glandular_level: float | None = None,
 ) -> tuple[np.ndarray, list[float]]:
     """Density differentiation: four segments of the FGT histogram -> labels.
 
     Seed: the histogram of the FGT pixels is divided into four segments; the
     first two are 25 % glandular, the third 75 %, the fourth 100 %.  The seed does
     not say how it divides; ``"quantile"`` (default) uses equal counts (quartile
-    edges), ``"value"`` equal widths between the 0.5 and 99.5 percentiles.
+    edges), ``"value"`` equal widths between the 0.5 and 99.5 percentiles, and
+    ``"level"`` reads each voxel's glandular fraction ``g = (v − A) / (G − A)`` from the
+    adipose and glandular levels ``A``, ``G`` (:func:`adipose_cupping_fit`,
+    :func:`threshold_signal`) and takes the nearest class, edges at ``g = 0.5`` (25 | 75 %)
+    and ``g = 0.875`` (75 | 100 %), so the class mix follows the data instead of a fixed
+    50/25/25 % split.
 
     Parameters
     ----------
     values : (n,) float
         CT numbers of the FGT voxels.
-    method : {"quantile", "value"}
+    method : {"quantile", "value", "level"}
     segment_levels : (4,) int
+    adipose_level, glandular_level : float, optional
+        ``A`` and ``G``; required by ``"level"``.
 
     Returns
     -------
@@ -1480,8 +1727,17 @@ def fgt_levels(
     elif method == "value":
         lo, hi = np.percentile(x, [0.5, 99.5])
         edges = lo + (hi - lo) * np.array([0.25, 0.5, 0.75])
+    elif method == "level":
+        if adipose_level is None or glandular_level is None or not glandular_level > adipose_level:
+            raise ValueError(
+                "fgt_split 'level' needs adipose and glandular levels with G > A "
+                f"(got A={adipose_level}, G={glandular_level}); use threshold_rule "
+                "'adipose_fit' or fgt_split 'quantile'"
+            )
+        a, g = float(adipose_level), float(glandular_level)
+        edges = a + (g - a) * np.array([0.5, 0.5, 0.875])
     else:
-        raise ValueError(f"method must be 'quantile' or 'value', got {method!r}")
+        raise ValueError(f"method must be 'quantile', 'value' or 'level', got {method!r}")
     seg = np.searchsorted(edges, x, side="right")
     return lv[seg], [float(e) for e in edges]
 
@@ -1729,7 +1985,17 @@ def segment_volume(
 
     # 3. scatter correction
     step("scatter_correction")
-    if p.scatter:
+    if p.scatter and p.scatter_method == "adipose_fit":
+        vc, sc_info = adipose_cupping_fit(
+            v,
+            breast,
+            spacing_mm=sp,
+            slice_axis=2,
+            depth_mm=depth,
+            margin_px=p.scatter_margin_px,
+            rounds=p.scatter_rounds,
+        )
+    elif p.scatter:
         vc, sc_info = scatter_correction(
             v,
             breast,
@@ -1741,10 +2007,26 @@ def segment_volume(
         )
     else:
         vc, sc_info = v, {"coeffs_mm": None}
+    if p.threshold_rule == "adipose_fit" and sc_info.get("adipose_level") is None:
+        # no fitted profile: the adipose level and noise of the values as they are
+        _, lv_info = adipose_cupping_fit(
+            vc,
+            breast,
+            spacing_mm=sp,
+            slice_axis=2,
+            depth_mm=depth,
+            margin_px=p.scatter_margin_px,
+            degree=0,
+            rounds=p.scatter_rounds,
+        )
+        sc_info = {**sc_info, **{k: lv_info[k] for k in ("adipose_level", "adipose_sigma")}}
     rec["scatter_correction"] = {
+        "method": p.scatter_method if p.scatter else None,
         "coeffs_mm": sc_info.get("coeffs_mm"),
         "radius_mm": sc_info.get("radius_mm"),
         "profile": sc_info.get("profile"),
+        "adipose_level": sc_info.get("adipose_level"),
+        "rounds": sc_info.get("rounds"),
     }
     if keep_steps:
         steps["corrected"] = vc
@@ -1776,6 +2058,10 @@ def segment_volume(
         moving_average=_odd(p.moving_average * slice_ratio),
         degree=p.poly_degree,
         keep_first=int(round(p.keep_first * slice_ratio)),
+        adipose_level=sc_info.get("adipose_level"),
+        adipose_sigma=sc_info.get("adipose_sigma"),
+        fraction=p.threshold_fraction,
+        glandular_quantile=p.glandular_quantile,
     )
     x_mm = org[2] + sp[2] * np.arange(v.shape[2])
     sig["slice_position_mm"] = [float(a) for a in (x_mm[::-1] if flip else x_mm)]
@@ -1857,7 +2143,13 @@ def segment_volume(
     labels = np.zeros(v.shape, dtype=np.uint8)
     labels[breast] = 2
     labels[skin] = 1
-    lv, edges = fgt_levels(vc[fgt], method=p.fgt_split, segment_levels=p.fgt_segment_levels)
+    lv, edges = fgt_levels(
+        vc[fgt],
+        method=p.fgt_split,
+        segment_levels=p.fgt_segment_levels,
+        adipose_level=sig.get("adipose_level"),
+        glandular_level=sig.get("glandular_level"),
+    )
     labels[fgt] = lv
     rec["fgt_levels"] = {"method": p.fgt_split, "edges": edges}
     counts = np.bincount(labels.reshape(-1), minlength=6)
