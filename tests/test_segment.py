@@ -475,10 +475,9 @@ def test_end_to_end_small_subject(small_subject, tmp_path):
     assert d["breast"] > 0.97
     assert d["fgt"] > 0.90  # measured 0.922 (0.908 with the earlier adipose_mode default)
     assert d["skin"] > 0.70  # measured 0.772; 1.5 mm skin is 3 voxels on this grid
-    # measured +2.96 (FGT volume +11 %): on this coarse grid (1 mm labels, 0.5 x 0.5 x 1 mm CT)
-    # the partial-volume rim of dense gland passes the 12.5 %-glandular threshold; at the
-    # default grid the benchmark subjects are within 2 pp (docs/segmentation.md)
-    assert abs(ev["glandular_fraction"]["difference_pp"]) < 3.5
+    # measured -0.55 with the level FGT split (+2.96 with the quartile split: FGT volume +11 %
+    # on this coarse grid, all of it counted at the split's fixed mix)
+    assert abs(ev["glandular_fraction"]["difference_pp"]) < 2.0
     sc = res.record["scatter_correction"]
     assert sc["method"] == "adipose_fit" and abs(sc["adipose_level"] - 9858) < 6  # 9861.7
     assert steps[0] == ("denoise", 0, 13) and steps[-1] == ("done", 13, 13)
