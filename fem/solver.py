@@ -283,8 +283,8 @@ class _System:
         out = {"F": F, "J": J, "valid": bool((J > 0).all())}
         if not out["valid"]:
             return out
-        W, f, K, h, J = element_kernels(F, self.dN, self.V, self.mu, self.coupled, tangent)
         v = self.V * J
+        kv = None
         if self.nodal:
             Ja = self.pattern.nodal(v) / self.Va
             if not (Ja > 0).all():
@@ -294,38 +294,35 @@ class _System:
             pa = dU / self.Va
             pe = pa[self.tets].mean(axis=1)
             out["Ja"], out["pa"] = Ja, pa
+            pk = pe  # the pressure the tangent and the Newton residual use
             if Jbar is not None:
                 if not (Jbar > 0).all():
                     out["valid"] = False
                     return out
                 _, dUm, d2U = volumetric_part(Jbar, self.wq, self.wl)
-                pem = (dUm / self.Va)[self.tets].mean(axis=1)
+                pk = (dUm / self.Va)[self.tets].mean(axis=1)
                 out["rc"] = self.Va * (Ja - Jbar)
         else:
             U, dU, d2U = volumetric_part(J, self.V * self.kq, self.V * self.kl)
-            pe = dU / self.V
+            pe = pk = dU / self.V
             out["Ja"] = self.pattern.nodal(v) / self.pattern.nodal(self.V)
+            kv = d2U * J**2  # U''/V² · v²: the element's own volumetric stiffness
+        W, f, K, h, J = element_kernels(
+            F, self.dN, self.V, self.mu, self.coupled, tangent, pv=pk * v, kv=kv
+        )
+        fp, g = pressure_kernels(pe, v, h)
         if Jbar is not None and self.nodal:
-            fpm, Kp, g = pressure_kernels(pem, v, h, tangent)
-            fp = pressure_kernels(pe, v, h, False)[0]
-            out["rm"] = self.pattern.vector(f + fpm) - load * self.fext
+            out["rm"] = self.pattern.vector(f + pressure_kernels(pk, v, h)[0]) - load * self.fext
             out["d2U"] = d2U
-        else:
-            fp, Kp, g = pressure_kernels(pe, v, h, tangent)
         fint = self.pattern.vector(f + fp)
         r = fint - load * self.fext
         energy = W.sum() + U.sum() - load * np.sum(self.fext * u)
         out.update(energy=float(energy), r=r, fint=fint, pe=pe, Pcoef=None)
         if tangent:
-            Ke = K + Kp
             if self.nodal:
                 out["Bb"] = self.pattern.bblocks(g, 0.25)
                 out["Dinv"] = self.Va**2 / d2U
-            else:
-                Ke = Ke + (d2U / self.V**2)[:, None, None, None, None] * np.einsum(
-                    "mai,mbk->maibk", g, g
-                )
-            out["Kb"] = self.pattern.blocks(Ke)
+            out["Kb"] = self.pattern.blocks(K)
         return out
 
 

@@ -30,10 +30,13 @@ def test_batched_matches_slow_loop(form, vol):
     dN, V = reference_gradients(Xall, tets)
     F = deformation_gradient(xall, tets, dN)
     mu, c, kq, kl = mat.coefficients()
-    W, f, K, h, J = element_kernels(F, dN, V, np.full(5, mu), np.full(5, bool(c)))
+    J = np.linalg.det(F)
     U, dU, d2U = volumetric_part(J, V * kq, V * kl)
-    fp, Kp, g = pressure_kernels(dU / V, V * J, h)
-    Kt = K + Kp + (d2U / V**2)[:, None, None, None, None] * np.einsum("mai,mbk->maibk", g, g)
+    # pressure geometric stiffness and the element's own volumetric term folded in
+    W, f, Kt, h, J = element_kernels(
+        F, dN, V, np.full(5, mu), np.full(5, bool(c)), pv=dU * J, kv=d2U * J**2
+    )
+    fp, g = pressure_kernels(dU / V, V * J, h)
     for e in range(5):
         Ws, fs, Ks = slow_element(X, xs[e], mat)
         assert W[e] + U[e] == pytest.approx(Ws, rel=1e-12)
