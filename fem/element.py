@@ -12,8 +12,8 @@ The element part (isochoric for the uncoupled form) gives
 and a pressure p acting on the current volume gives f_ai = p v h_ai, geometric stiffness
 p v (h_ai h_bk − h_bi h_ak) and ∂v/∂x_bi = v h_bi.  The tangent is built without 12 × 12
 einsums: one batched rank-2 matrix product, one outer product read transposed, and a
-diagonal update (~5× faster than term-by-term einsums on 100 k tets).  ``slow_element`` is the loop-by-loop
-reference these batched kernels are tested against.
+diagonal update (~4× faster than term-by-term einsums on 100 k tets).  ``slow_element``
+is the loop-by-loop reference these batched kernels are tested against.
 """
 
 from __future__ import annotations
