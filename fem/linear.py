@@ -8,7 +8,7 @@ import scipy.sparse.linalg as spla
 
 from .errors import FEMError
 
-__all__ = ["make_linear_solver", "have_pardiso"]
+__all__ = ["gmres", "have_pardiso", "make_linear_solver"]
 
 
 def have_pardiso() -> bool:
@@ -19,18 +19,72 @@ def have_pardiso() -> bool:
     return True
 
 
+def gmres(matvec, b, precond, x0=None, rtol=1e-8, maxiter=20):
+    """Right-preconditioned GMRES without restart (modified Gram–Schmidt, Givens rotations).
+
+    Solves A x = b to ‖b − A x‖ ≤ rtol ‖b‖ (the true residual: with right preconditioning
+    the Arnoldi residual is that of the unpreconditioned system).  ``matvec`` and
+    ``precond`` map (N,) → (N,).  Returns (x, iterations, converged).
+    """
+    N = len(b)
+    x = np.zeros(N) if x0 is None else x0.copy()
+    r = b - matvec(x) if x0 is not None else b.copy()
+    bn = np.linalg.norm(b)
+    beta = np.linalg.norm(r)
+    if bn == 0 or beta <= rtol * bn:
+        return x, 0, True
+    Vb = np.zeros((maxiter + 1, N))
+    Zb = np.zeros((maxiter, N))
+    H = np.zeros((maxiter + 1, maxiter))
+    cs, sn = np.zeros(maxiter), np.zeros(maxiter)
+    g = np.zeros(maxiter + 1)
+    g[0] = beta
+    Vb[0] = r / beta
+    k = 0
+    for k in range(maxiter):
+        Zb[k] = precond(Vb[k])
+        w = matvec(Zb[k])
+        for j in range(k + 1):
+            H[j, k] = w @ Vb[j]
+            w -= H[j, k] * Vb[j]
+        H[k + 1, k] = np.linalg.norm(w)
+        if H[k + 1, k] > 0:
+            Vb[k + 1] = w / H[k + 1, k]
+        for j in range(k):  # earlier rotations
+            t = cs[j] * H[j, k] + sn[j] * H[j + 1, k]
+            H[j + 1, k] = -sn[j] * H[j, k] + cs[j] * H[j + 1, k]
+            H[j, k] = t
+        d = np.hypot(H[k, k], H[k + 1, k])
+        cs[k], sn[k] = H[k, k] / d, H[k + 1, k] / d
+        H[k, k], H[k + 1, k] = d, 0.0
+        g[k + 1] = -sn[k] * g[k]
+        g[k] = cs[k] * g[k]
+        if abs(g[k + 1]) <= rtol * bn:
+            break
+    n_it = k + 1
+    y = np.linalg.solve(np.triu(H[:n_it, :n_it]), g[:n_it])
+    x += y @ Zb[:n_it]
+    res = np.linalg.norm(b - matvec(x))
+    return x, n_it, bool(res <= rtol * bn * 1.5)
+
+
 class _Pardiso:
     """MKL PARDISO, symmetric indefinite (mtype −2) on the augmented matrix.
 
-    The ordering is computed once per pattern.  A factorization is reused across Newton
-    iterations (and steps) as the preconditioner of CG on the condensed tangent, which
-    converges in a few iterations while the tangent changes little; when it does not
-    within ``reuse_maxiter`` the matrix is factorized afresh.
+    The ordering is computed once per pattern.  With ``reuse`` (the default) a
+    factorization is kept as the preconditioner of GMRES on the current augmented matrix
+    for the following Newton iterations: an inexact Newton step (the caller passes the
+    forcing term ``rtol``) then costs a few triangular solves and matrix products instead
+    of a factorization.  The matrix is factorized afresh when none is stored, when the
+    constrained unknowns or nodal frames changed at more than ``max_changed`` unknowns
+    since the stored one, or when GMRES does not reach ``rtol`` in ``reuse_maxiter``
+    iterations; after a GMRES solve that needed more than half of them, the next call
+    factorizes directly (the tangent has moved too far).
     """
 
     name = "pardiso"
 
-    def __init__(self, pattern, reuse=False, reuse_maxiter=8, rtol=1e-10):
+    def __init__(self, pattern, reuse=True, reuse_maxiter=12, max_changed=6):
         import pypardiso
 
         self.p = pattern
@@ -38,10 +92,11 @@ class _Pardiso:
         self.analysed = False
         self.factorizations = 0
         self.solves = 0
-        self.cg_iterations = []
-        self.reuse, self.reuse_maxiter, self.rtol = reuse, reuse_maxiter, rtol
+        self.gmres_iterations = []
+        self.reuse, self.reuse_maxiter, self.max_changed = reuse, reuse_maxiter, max_changed
         self._A = None
-        self._skip = False
+        self._key = None
+        self._stale = True
 
     def _call(self, A, b, phase):
         s = self.s
@@ -61,79 +116,44 @@ class _Pardiso:
         self.solves += 1
         return self._call(self._A, r, 33)
 
+    def _changed(self, key):
+        if self._key is None or key is None:
+            return True
+        cons, R = key
+        c0, R0 = self._key
+        moved = np.abs(R - R0).max(axis=(1, 2)) > 1e-12
+        return int((cons != c0).sum()) + 3 * int(moved.sum()) > self.max_changed
+
     def solve(self, data, rhs, system=None):
         A = self.p.matrix(data)
-        if self.reuse and self._A is not None and not self._skip:
-            x = self._pcg(data, rhs)
-            if x is not None:
+        system = system or {}
+        rtol = system.get("rtol")
+        key = None
+        if "cons" in system and "R" in system:
+            key = (np.asarray(system["cons"]).copy(), np.asarray(system["R"]).copy())
+        if (
+            self.reuse
+            and rtol is not None
+            and self._A is not None
+            and not self._stale
+            and not self._changed(key)
+        ):
+            p = self.p
+            x, its, ok = gmres(
+                lambda v: p.sym_matvec(data, v),
+                rhs,
+                self._precond,
+                rtol=rtol,
+                maxiter=self.reuse_maxiter,
+            )
+            self.gmres_iterations.append(its)
+            if ok:
+                self._stale = its > self.reuse_maxiter // 2
                 return x
-            self._skip = True  # the tangent moves fast: factorize directly next time too
-        else:
-            self._skip = False
         self._factor(A)
+        self._key = key
+        self._stale = False
         return self._precond(rhs)
-
-    def _pcg(self, data, rhs):
-        """CG on the condensed system, preconditioned by the stored factorization."""
-        p = self.p
-        N = 3 * p.n
-        A = p.matrix(data)
-        At = A.T.tocsr()
-        dg = data[p.diag]
-
-        def full(v):
-            return A @ v + At @ v - dg * v
-
-        if p.augmented:
-            Dinv = -dg[N:]
-            Bt = A[:N, N:].tocsr()
-
-            def op(x):
-                z = np.zeros(p.size)
-                z[:N] = x
-                y = full(z)  # [K x; B x]
-                return y[:N] + Bt @ (y[N:] / Dinv)
-
-            b = rhs[:N] + Bt @ (rhs[N:] / Dinv)
-        else:
-            op = full
-            b = rhs
-
-        def prec(r):
-            z = np.zeros(p.size)
-            z[: len(r)] = r
-            return self._precond(z)[: len(r)]
-
-        x = prec(b)
-        r = b - op(x)
-        z = prec(r)
-        d = z.copy()
-        rz = r @ z
-        bn = np.linalg.norm(b) + 1e-300
-        for k in range(self.reuse_maxiter):
-            if np.linalg.norm(r) <= self.rtol * bn:
-                self.cg_iterations.append(k)
-                break
-            q = op(d)
-            dq = d @ q
-            if not dq > 0:
-                return None
-            a = rz / dq
-            x += a * d
-            r -= a * q
-            z = prec(r)
-            rz, rz_old = r @ z, rz
-            d = z + (rz / rz_old) * d
-        else:
-            if np.linalg.norm(r) > self.rtol * bn:
-                return None
-            self.cg_iterations.append(self.reuse_maxiter)
-        if not p.augmented:
-            return x
-        out = np.zeros(p.size)
-        out[:N] = x
-        # y = D (B x - b2) is not needed by the caller (only Δu), leave zeros
-        return out
 
     def close(self):
         try:

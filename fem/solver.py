@@ -672,7 +672,7 @@ def solve(
             ref = max(
                 np.linalg.norm(ev["fint"]), np.linalg.norm(load_new * s.fext), 1e-12 * s.force_scale
             )
-            fr = np.linalg.norm(rfree) / ref
+            fr = fr_newton = np.linalg.norm(rfree) / ref
             if Jb is not None:  # the displacement formulation's residual must converge too
                 rp = np.einsum("nij,nj->ni", R, ev["r"]) if rot.any() else ev["r"]
                 frp = np.linalg.norm(np.where(free, rp, 0.0)) / ref
@@ -702,7 +702,11 @@ def solve(
             rhs[cu] = scale * dvec[cu]
             datac = pat.constrain(data, cu, scale)
             try:
-                xsol = lin.solve(datac, rhs, {"x": s.X + u_, "R": R})
+                # inexact Newton: a solver that can (PARDISO reusing a factorization)
+                # stops at a forcing term proportional to the residual, which keeps the
+                # convergence quadratic (Eisenstat & Walker 1996, choice η ~ ‖r‖)
+                rtol = float(np.clip(1e-2 * fr_newton, 1e-12, 1e-4))
+                xsol = lin.solve(datac, rhs, {"x": s.X + u_, "R": R, "cons": cu, "rtol": rtol})
             except (np.linalg.LinAlgError, RuntimeError) as e:
                 raise _StepFailed(f"linear solve failed: {e}") from e
             if not np.isfinite(xsol).all():

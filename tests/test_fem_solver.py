@@ -302,3 +302,44 @@ def test_linear_solvers_agree():
     np.testing.assert_allclose(
         solve(pr, steps=1, linear="pardiso").displacement, ref, atol=1e-8 * np.abs(ref).max()
     )
+
+
+def test_gmres_against_dense_solve():
+    """The right-preconditioned GMRES of the factorization reuse, against numpy.linalg."""
+    from fem.linear import gmres
+
+    rng = np.random.default_rng(3)
+    n = 80
+    A = np.eye(n) * 4 + rng.standard_normal((n, n)) / np.sqrt(n)
+    b = rng.standard_normal(n)
+    x_ref = np.linalg.solve(A, b)
+    # preconditioner: the exact inverse of a nearby matrix (a reused factorization)
+    M = np.linalg.inv(A + 0.05 * rng.standard_normal((n, n)) / np.sqrt(n))
+    x, its, ok = gmres(lambda v: A @ v, b, lambda v: M @ v, rtol=1e-12, maxiter=30)
+    assert ok and its <= 12
+    np.testing.assert_allclose(x, x_ref, rtol=0, atol=1e-10 * np.abs(x_ref).max())
+    # without a good preconditioner it needs (many) more iterations, and says so if capped
+    x1, its1, ok1 = gmres(lambda v: A @ v, b, lambda v: v, rtol=1e-12, maxiter=5)
+    assert not ok1 and its1 == 5
+    assert np.linalg.norm(A @ x1 - b) > 1e-6 * np.linalg.norm(b)
+
+
+def test_pardiso_reuses_factorizations_with_the_same_answer():
+    pytest.importorskip("pypardiso")
+    mesh = box_mesh((3, 3, 3), size=(H, H, H))
+    X = mesh.nodes
+    top = np.flatnonzero(X[:, 2] > H - 1e-9)
+    bot = np.flatnonzero(X[:, 2] < 1e-9)
+    pr = Problem(
+        mesh,
+        {0: NeoHookean.from_E_nu(E_KPA, 0.49)},
+        fixed=bot,
+        forces=(top, np.tile([2e-4, 0.0, -3e-4], (len(top), 1))),
+    )
+    r = solve(pr, steps=2, linear="pardiso")
+    its = sum(e["iterations"] for e in r.history)
+    # constraints never change here: after the first factorization most Newton updates are
+    # GMRES solves preconditioned by a stored factorization
+    assert r.history[-1]["factorizations"] < its
+    ref = solve(pr, steps=2, linear="scipy")
+    np.testing.assert_allclose(r.displacement, ref.displacement, atol=1e-8 * H)
