@@ -9,6 +9,14 @@ truth resampled to the CT grid by nearest neighbour.  Prints JSON; with --out wr
 
 Variants (--variants) rerun the "medium" subject with single steps switched to the seed's
 choice or off, to report each step's measured effect.
+
+The seed's Table 2 (--roi-noise; default subject "medium", others with --subjects): the
+simulated CT denoised with 0, 10 and 40 iterations of denoise_pde (the per-slice noise
+sigma as segment_volume estimates it), ten 100 x 100 ROIs across ten slices, 3 mm inside
+the breast mask of the raw CT (segment.breast_mask), mean +- sd of the ROI standard
+deviations; the same ROIs of the noise-free simulation give the texture alone.
+
+    python benchmarks/segmentation.py --roi-noise --out /tmp/roi_noise.json
 """
 
 from __future__ import annotations
@@ -19,9 +27,17 @@ import platform
 import sys
 import time
 
+import numpy as np
+
 from phantomgen._io import atomic_write_json, json_dumps
-from phantomgen.ctsim import CTSimParams, simulate_ct
-from phantomgen.segment import SegmentParams, segment_volume
+from phantomgen.ctsim import CTSimParams, noise_sigma, simulate_ct
+from phantomgen.segment import (
+    SegmentParams,
+    breast_mask,
+    estimate_noise_sigma,
+    roi_noise_table,
+    segment_volume,
+)
 from phantomgen.synth import SubjectParams, synthesize
 from phantomgen.version import __version__
 
@@ -91,6 +107,66 @@ def run_subject(name, volume_ml, gf, seed, overrides=None, ct_seed=1):
     }
 
 
+#: The seed's Table 2: mean +- sd of the standard deviations of ten 100 x 100 ROIs
+#: (units not stated) after 0, 10 and 40 denoising iterations of the projections.
+SEED_TABLE2 = {"iterations": [0, 10, 40], "mean": [0.119, 0.07, 0.057], "sd": [0.013, 0.011, 0.011]}
+
+
+def run_roi_noise(name, volume_ml, gf, seed, ct_seed=1, roi_seed=0):
+    """The seed's Table 2 on one simulated subject (see the module docstring)."""
+    t0 = time.perf_counter()
+    sp = SubjectParams.draw(seed, volume_ml=volume_ml, glandular_fraction=gf)
+    labels = synthesize(sp, 0.5, seed)
+    p = CTSimParams()
+    ct = simulate_ct(labels, seed=ct_seed, params=p)
+    clean = simulate_ct(
+        labels, seed=ct_seed, params=CTSimParams(noise_sigma_chest_wall=0, noise_sigma_nipple=0)
+    )
+    v0 = ct.values
+    q = SegmentParams()
+    # the noise sigma per slice as segment_volume estimates it (rough mask, no opening)
+    rough, _ = breast_mask(
+        v0, prethreshold=q.breast_prethreshold, opening_px=0, spacing_mm=ct.spacing_mm
+    )
+    sigma = estimate_noise_sigma(v0, rough)
+    del rough
+    breast, _ = breast_mask(
+        v0,
+        prethreshold=q.breast_prethreshold,
+        opening_px=q.breast_opening_px,
+        spacing_mm=ct.spacing_mm,
+    )
+    t_prep = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    tab = roi_noise_table(
+        v0,
+        breast,
+        iterations=(0, 10, 40),
+        n_rois=10,
+        roi_px=100,
+        margin_mm=3.0,
+        seed=roi_seed,
+        kappa=q.denoise_kappa,
+        noise_sigma=sigma,
+        spacing_mm=ct.spacing_mm,
+        reference=clean.values,
+    )
+    x_mm = ct.origin_mm[2] + ct.spacing_mm[2] * np.arange(ct.shape[2])
+    sig_ct = noise_sigma(x_mm, ct.metadata["breast_length_mm"], p)
+    tab["roi_slice_x_mm"] = [float(x_mm[r["slice"]]) for r in tab["rois"]]
+    tab["simulated_noise_sigma_at_rois"] = [float(sig_ct[r["slice"]]) for r in tab["rois"]]
+    return {
+        "subject": name,
+        "volume_ml": volume_ml,
+        "glandular_fraction_requested": gf,
+        "seed": seed,
+        "ct_seed": ct_seed,
+        "ct_shape": list(ct.shape),
+        "table": tab,
+        "timing_s": {"prepare": t_prep, "table": time.perf_counter() - t0},
+    }
+
+
 def _true_cupping(ct):
     """The simulator's cupping a x² + b x as a polynomial in r (mm), [c2, c1, 0]."""
     md = ct.metadata
@@ -105,7 +181,22 @@ def main(argv=None):
     ap.add_argument("--out", help="write the JSON here too")
     ap.add_argument("--subjects", nargs="*", help="subset of subject names")
     ap.add_argument("--variants", action="store_true", help="also run the variants")
+    ap.add_argument("--roi-noise", action="store_true", help="only the seed's Table 2 (ROI noise)")
     args = ap.parse_args(argv)
+    if args.roi_noise:
+        names = args.subjects or ["medium"]
+        doc = {
+            "benchmark": "segmentation_roi_noise",
+            "command": "python benchmarks/segmentation.py " + " ".join(argv or sys.argv[1:]),
+            "phantomgen": __version__,
+            "seed_table2": SEED_TABLE2,
+            "seed_relative": [m / SEED_TABLE2["mean"][0] for m in SEED_TABLE2["mean"]],
+            "subjects": [run_roi_noise(*s) for s in SUBJECTS if s[0] in names],
+        }
+        if args.out:
+            atomic_write_json(args.out, doc)
+        print(json_dumps(doc))
+        return
     subjects = [s for s in SUBJECTS if not args.subjects or s[0] in args.subjects]
     doc = {
         "benchmark": "segmentation",

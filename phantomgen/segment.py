@@ -95,6 +95,9 @@ __all__ = [
     "local_std",
     "otsu_threshold",
     "remove_small_islands",
+    "roi_noise_table",
+    "roi_positions",
+    "roi_std",
     "scatter_correction",
     "segment_file",
     "segment_volume",
@@ -205,15 +208,84 @@ def _disk_count(radius_px: float) -> int:
     return sum(2 * w + 1 for _, w in _disk_rows(radius_px))
 
 
-def _inplane_edt(mask: np.ndarray, spacing_plane) -> np.ndarray:
-    """In-plane Euclidean distance (mm) of each True pixel to the nearest False one.
+def _slice_boxes(mask: np.ndarray, margin: int = 0):
+    """Per slice with any True pixel: ``(k, i0, i1, j0, j1)``, its in-plane bounding box
+    grown by ``margin`` pixels and clipped to the image (``mask`` slice axis last)."""
+    n0, n1, _ = mask.shape
+    rows = mask.any(axis=1)  # (n0, ns)
+    cols = mask.any(axis=0)  # (n1, ns)
+    out = []
+    for k in np.flatnonzero(rows.any(axis=0)):  # the slices holding True pixels
+        ri = np.flatnonzero(rows[:, k])
+        cj = np.flatnonzero(cols[:, k])
+        out.append(
+            (
+                int(k),
+                max(int(ri[0]) - margin, 0),
+                min(int(ri[-1]) + 1 + margin, n0),
+                max(int(cj[0]) - margin, 0),
+                min(int(cj[-1]) + 1 + margin, n1),
+            )
+        )
+    return out
 
-    ``mask`` is (n0, n1, n_slices).  A slice with no False pixel gets +inf.
+
+def _inplane_edt(mask: np.ndarray, spacing_plane) -> np.ndarray:
+    """In-plane Euclidean distance (mm, float32) of each True pixel to the nearest False one.
+
+    ``mask`` is (n0, n1, n_slices); outside the image counts as False.  Computed
+    slice by slice (2D ``distance_transform_edt``) on each slice's bounding box of
+    True pixels padded by one False pixel: a False pixel outside the box is never
+    nearer than the box's padding (clamp it onto the padding ring), so the result
+    equals the 2D transform of the whole padded slice.  False pixels get 0.
     """
-    big = 1e6 * max(spacing_plane)
-    pad = np.pad(mask, ((1, 1), (1, 1), (0, 0)), constant_values=False)
-    d = ndimage.distance_transform_edt(pad, sampling=(spacing_plane[0], spacing_plane[1], big))
-    return d[1:-1, 1:-1, :].astype(np.float32)
+    out = np.zeros(mask.shape, dtype=np.float32)
+    sp = (float(spacing_plane[0]), float(spacing_plane[1]))
+    for k, i0, i1, j0, j1 in _slice_boxes(mask):  # slices: bounded memory
+        sub = np.pad(mask[i0:i1, j0:j1, k], 1)
+        d = ndimage.distance_transform_edt(sub, sampling=sp)
+        out[i0:i1, j0:j1, k] = d[1:-1, 1:-1]
+    return out
+
+
+def _inplane_within(feature: np.ndarray, r_mm: float, spacing_plane) -> np.ndarray:
+    """``_inplane_edt(~feature) <= r_mm``: pixels within ``r_mm`` (in plane) of a True pixel
+    of ``feature`` or of the outside of the image (bool, slice axis last).
+
+    The distance is the minimum over the True pixels and the image border, so the test
+    splits into a fixed border band (one 2D transform of an empty slice) and, per
+    slice, a transform of the True pixels' bounding box grown by more than ``r_mm``
+    (a pixel outside it is farther than ``r_mm`` from every True pixel).  Each
+    distance is rounded to float32 before the comparison, as ``_inplane_edt`` does.
+    """
+    n0, n1, ns = feature.shape
+    sp = (float(spacing_plane[0]), float(spacing_plane[1]))
+    ring = ndimage.distance_transform_edt(np.pad(np.ones((n0, n1), bool), 1), sampling=sp)
+    band = ring[1:-1, 1:-1].astype(np.float32) <= r_mm
+    out = np.repeat(band[:, :, None], ns, axis=2)
+    margin = int(math.floor(r_mm / min(sp))) + 2
+    for k, i0, i1, j0, j1 in _slice_boxes(feature, margin):
+        sub = ~feature[i0:i1, j0:j1, k]
+        d = ndimage.distance_transform_edt(sub, sampling=sp).astype(np.float32)
+        out[i0:i1, j0:j1, k] |= d <= r_mm
+    return out
+
+
+def _fill_holes_inplane(mask: np.ndarray) -> np.ndarray:
+    """``binary_fill_holes`` per slice (4-connected background, slice axis last).
+
+    A background pixel stays background when its 4-connected background component
+    of the slice reaches the image border; the rest (holes) are filled.  One
+    ``label`` of the background instead of the iterated dilation.
+    """
+    lab, n = ndimage.label(~mask, structure=_inplane_structure(1))
+    if n == 0:
+        return np.array(mask, dtype=bool, copy=True)
+    outer = np.zeros(n + 1, dtype=bool)
+    for face in (lab[0], lab[-1], lab[:, 0], lab[:, -1]):
+        outer[face] = True
+    outer[0] = False
+    return ~outer[lab]
 
 
 def _slice_index(shape) -> np.ndarray:
@@ -428,6 +500,7 @@ def denoise_pde(
     noise_sigma=None,
     spacing_mm=SEED_SPACING_MM,
     slice_axis: int = 2,
+    chunk: int = 16,
 ) -> np.ndarray:
     """Spatially adaptive partial-diffusion (Perona–Malik) denoising of a volume.
 
@@ -445,6 +518,12 @@ def denoise_pde(
     slice axis use the ``K`` of the lower slice.  Insulated boundaries (no flux
     out of the volume).
 
+    Each time step is computed in chunks of ``chunk`` planes along an axis other
+    than the slice axis, updated in place behind the chunk (the last plane of the
+    previous chunk is kept from before its update): memory is the volume plus
+    chunk-sized temporaries, and every voxel's terms are added in the same order as
+    a whole-volume update, so the result is the same to the bit.
+
     Parameters
     ----------
     values : (n0, n1, n2) float32 or float64
@@ -458,6 +537,8 @@ def denoise_pde(
     spacing_mm : (3,) float
         Voxel size in array order.
     slice_axis : int
+    chunk : int
+        Planes per chunk.
 
     Returns
     -------
@@ -475,29 +556,66 @@ def denoise_pde(
     shape = [1, 1, 1]
     shape[slice_axis] = ns
     inv_k2 = (1.0 / kk**2).astype(dtype).reshape(shape)
+    ik_slice = np.take(inv_k2, np.arange(ns - 1), axis=slice_axis)  # the lower slice's K
     h = np.asarray(spacing_mm, dtype=np.float64)
     w = (h.min() / h) ** 2
     dt = 1.0 / (2.0 * w.sum() + 1.0)
     coef = [dtype.type(dt * wa) for wa in w]
-    acc = np.empty_like(u)
+    ca = 0 if slice_axis != 0 else 1  # the chunked axis (never the slice axis)
+    n = u.shape[ca]
+    step = max(1, int(chunk))
+
+    def sl(ax, a, b):
+        t = [slice(None)] * 3
+        t[ax] = slice(a, b)
+        return tuple(t)
+
+    def flux(g, ik, c):
+        """``c · g · exp(−g² / K²)``, in place of ``g``'s temporaries."""
+        t = np.multiply(g, g)
+        np.negative(t, out=t)
+        t *= ik
+        np.exp(t, out=t)
+        t *= g
+        t *= c
+        return t
+
     for _ in range(int(iterations)):  # the time steps of the PDE
-        acc.fill(0)
-        for ax in range(3):
-            g = np.diff(u, axis=ax)
-            if ax == slice_axis:
-                ik = np.take(inv_k2, np.arange(ns - 1), axis=ax)
-            else:
-                ik = inv_k2
-            flux = g * np.exp(-(g * g) * ik)
-            flux *= coef[ax]
-            lo = [slice(None)] * 3
-            hi = [slice(None)] * 3
-            lo[ax] = slice(0, -1)
-            hi[ax] = slice(1, None)
-            acc[tuple(lo)] += flux
-            acc[tuple(hi)] -= flux
-            del g, flux
-        u += acc
+        prev = None  # the previous chunk's last row, before its update
+        for a in range(0, n, step):  # chunks of axis ``ca``: bounded temporaries
+            b = min(a + step, n)
+            blk = u[sl(ca, a, b)]
+            acc = np.zeros(blk.shape, dtype=dtype)
+            # per voxel the terms are added in the order of the whole-volume update:
+            # axis 0 forward, axis 0 backward, axis 1 forward, ...
+            for ax in range(3):
+                if ax == ca:
+                    parts = [prev] if prev is not None else []
+                    parts.append(blk)
+                    if b < n:
+                        parts.append(u[sl(ca, b, b + 1)])
+                    ext = np.concatenate(parts, axis=ca) if len(parts) > 1 else blk
+                    off = 1 if prev is not None else 0  # row ``a`` in ``ext``
+                    fx = flux(np.diff(ext, axis=ca), inv_k2, coef[ax])
+                    # fx[p] is the flux between global rows a - off + p and a - off + p + 1
+                    top = min(b, n - 1) - a  # rows a..a+top-1 have a forward pair
+                    if top > 0:
+                        acc[sl(ca, 0, top)] += fx[sl(ca, off, off + top)]
+                    first = 1 if a == 0 else 0  # rows with a backward pair
+                    if b - a - first > 0:
+                        p0 = off - 1 + first
+                        acc[sl(ca, first, b - a)] -= fx[sl(ca, p0, p0 + b - a - first)]
+                    del ext, fx
+                else:
+                    if blk.shape[ax] < 2:
+                        continue
+                    ik = ik_slice if ax == slice_axis else inv_k2
+                    fx = flux(np.diff(blk, axis=ax), ik, coef[ax])
+                    acc[sl(ax, 0, -1)] += fx
+                    acc[sl(ax, 1, None)] -= fx
+                    del fx
+            prev = u[sl(ca, b - 1, b)].copy()
+            blk += acc
     return u
 
 
@@ -531,6 +649,209 @@ def _denoise_reference(values, *, iterations, kappa, noise_sigma, spacing_mm, sl
                     new[p] = u[p] + dt * total
         u = new
     return u
+
+
+def roi_positions(
+    breast: np.ndarray,
+    *,
+    n_rois: int = 10,
+    roi_px: int = 100,
+    margin_mm: float = 3.0,
+    spacing_mm=SEED_SPACING_MM,
+    slice_axis: int = 2,
+    seed: int | np.random.Generator | None = 0,
+) -> list[dict]:
+    """Square in-plane ROIs for the seed's Table 2: one per slice, ``n_rois`` slices.
+
+    A slice qualifies when a ``roi_px`` x ``roi_px`` window lies wholly inside the
+    breast mask shrunk by ``margin_mm`` in plane (away from the skin and its blur;
+    3 mm = the skin band of :func:`skin_mask`).  The slices are spread evenly through
+    the qualifying ones (``linspace`` over their list, both ends included) and in each
+    the window's corner is drawn uniformly from the positions that fit (``seed``), so
+    the same mask and seed give the same ROIs.
+
+    Returns
+    -------
+    list of dict
+        ``slice``, ``i0``, ``j0`` (corner; rows ``i0 : i0 + roi_px`` of array axis 0 and
+        columns ``j0 : j0 + roi_px`` of axis 1 with the slice axis last).
+
+    Raises
+    ------
+    ValueError
+        Fewer than ``n_rois`` slices hold such a window.
+    """
+    b = _last(np.asarray(breast, dtype=bool), slice_axis)
+    sp_all = np.asarray(spacing_mm, dtype=np.float64)
+    sp = tuple(sp_all[_plane_axes(slice_axis)])
+    r = int(roi_px)
+    n0, n1, ns = b.shape
+    if r < 1 or r > min(n0, n1):
+        raise ValueError(f"roi_px must be 1..{min(n0, n1)}, got {roi_px}")
+    inner = _inplane_edt(b, sp) > margin_mm
+    c = np.zeros((n0 + 1, n1 + 1, ns), dtype=np.int32)  # summed-area table per slice
+    np.cumsum(inner, axis=0, dtype=np.int32, out=c[1:, 1:])
+    np.cumsum(c[1:, 1:], axis=1, out=c[1:, 1:])
+    win = c[r:, r:] - c[:-r, r:] - c[r:, :-r] + c[:-r, :-r]
+    fits = win == r * r
+    good = np.flatnonzero(fits.any(axis=(0, 1)))
+    if good.size < n_rois:
+        raise ValueError(
+            f"only {good.size} slice(s) hold a {r} x {r} ROI {margin_mm:g} mm inside the "
+            f"breast mask; need {n_rois}: pass a smaller roi_px, margin_mm or n_rois"
+        )
+    pick = good[np.round(np.linspace(0, good.size - 1, int(n_rois))).astype(np.int64)]
+    rng = np.random.default_rng(seed)
+    out = []
+    for k in pick:  # one ROI per chosen slice
+        cand = np.flatnonzero(fits[:, :, k])
+        i0, j0 = np.unravel_index(cand[int(rng.integers(cand.size))], fits.shape[:2])
+        out.append({"slice": int(k), "i0": int(i0), "j0": int(j0)})
+    return out
+
+
+def roi_std(values: np.ndarray, rois, roi_px: int, *, slice_axis: int = 2) -> np.ndarray:
+    """Population standard deviation (float64) of ``values`` in each ROI (:func:`roi_positions`)."""
+    v = _last(values, slice_axis)
+    r = int(roi_px)
+    return np.array(
+        [
+            float(
+                np.std(
+                    np.asarray(
+                        v[q["i0"] : q["i0"] + r, q["j0"] : q["j0"] + r, q["slice"]],
+                        dtype=np.float64,
+                    )
+                )
+            )
+            for q in rois
+        ]
+    )
+
+
+def roi_noise_table(
+    values: np.ndarray,
+    breast: np.ndarray,
+    *,
+    iterations=(0, 10, 40),
+    n_rois: int = 10,
+    roi_px: int = 100,
+    margin_mm: float = 3.0,
+    seed: int | np.random.Generator | None = 0,
+    kappa: float = 2.0,
+    noise_sigma=None,
+    spacing_mm=SEED_SPACING_MM,
+    slice_axis: int = 2,
+    reference: np.ndarray | None = None,
+) -> dict:
+    """The seed's Table 2 on a volume: mean ± sd of ROI standard deviations per denoising.
+
+    Seed: the projections were denoised with 0, 10 and 40 iterations before
+    reconstruction; ten 100 x 100 ROIs across ten slices of the reconstructed volume,
+    the mean of their standard deviations reported (0.119 ± 0.013, 0.07 ± 0.011,
+    0.057 ± 0.011).  Here the *volume* is denoised with :func:`denoise_pde` (as
+    :func:`segment_volume` does; iterations not rescaled), the ROIs placed once by
+    :func:`roi_positions` (inside ``breast`` and ``margin_mm`` from its edge) and the
+    same ROIs measured at every iteration count.  The standard deviation of an ROI
+    includes the anatomy inside it (adipose / gland texture), as in the seed; with
+    ``reference`` (e.g. the noise-free simulation) that texture alone is reported too.
+
+    The iteration counts are run incrementally (0 → 10 → 40 is 10 then 30 more
+    iterations with the same per-slice noise sigma, identical to running each count
+    from the start).
+
+    Parameters
+    ----------
+    values : (n0, n1, n2) float
+        CT numbers, not modified.
+    breast : (n0, n1, n2) bool
+    iterations : sequence of int
+        Ascending or not; reported in the given order.
+    n_rois, roi_px, margin_mm, seed
+        See :func:`roi_positions` (``roi_px`` in pixels of the data).
+    kappa, noise_sigma
+        For :func:`denoise_pde`; ``noise_sigma`` default :func:`estimate_noise_sigma`
+        over ``breast``.
+    spacing_mm : (3,) float
+    slice_axis : int
+    reference : (n0, n1, n2) float, optional
+
+    Returns
+    -------
+    dict
+        ``iterations``, ``roi_std`` (per count: ``n_rois`` values), ``mean``, ``sd``
+        (sample sd over the ROIs, ddof 1, as a "±"), ``relative`` (``mean`` over the
+        mean at the first count, 0 by default), ``rois``, ``roi_px``, ``margin_mm``,
+        ``seed``, ``noise_sigma_first_last``, and with ``reference``
+        ``reference_roi_std`` / ``reference_mean`` / ``reference_sd`` (the reference's
+        own ROI std: the texture alone) and ``residual_roi_std`` / ``residual_mean`` /
+        ``residual_sd`` per count (std of the denoised minus the reference: the noise
+        left plus what the diffusion took from the texture).
+    """
+    its = [int(n) for n in iterations]
+    if not its or min(its) < 0:
+        raise ValueError(f"iterations must be counts >= 0, got {iterations}")
+    rois = roi_positions(
+        breast,
+        n_rois=n_rois,
+        roi_px=roi_px,
+        margin_mm=margin_mm,
+        spacing_mm=spacing_mm,
+        slice_axis=slice_axis,
+        seed=seed,
+    )
+    if noise_sigma is None:
+        noise_sigma = estimate_noise_sigma(values, breast, slice_axis=slice_axis)
+    sig = np.broadcast_to(np.asarray(noise_sigma, dtype=np.float64), (values.shape[slice_axis],))
+    kw = dict(kappa=kappa, noise_sigma=sig, spacing_mm=spacing_mm, slice_axis=slice_axis)
+    stds: dict[int, np.ndarray] = {}
+    resid: dict[int, np.ndarray] = {}
+    u = np.asarray(values)
+    done = 0
+    for n in sorted(set(its)):  # incremental: each count continues from the previous
+        if n > done:
+            u = denoise_pde(u, iterations=n - done, **kw)
+            done = n
+        stds[n] = roi_std(u, rois, roi_px, slice_axis=slice_axis)
+        if reference is not None:
+            resid[n] = _roi_residual_std(u, reference, rois, roi_px, slice_axis)
+    del u
+    mean = [float(stds[n].mean()) for n in its]
+    out = {
+        "iterations": its,
+        "roi_std": [[float(a) for a in stds[n]] for n in its],
+        "mean": mean,
+        "sd": [float(np.std(stds[n], ddof=1)) if len(rois) > 1 else 0.0 for n in its],
+        "relative": [m / mean[0] if mean[0] > 0 else float("nan") for m in mean],
+        "rois": rois,
+        "roi_px": int(roi_px),
+        "margin_mm": float(margin_mm),
+        "seed": seed if isinstance(seed, (int, np.integer)) or seed is None else repr(seed),
+        "noise_sigma_first_last": [float(sig[0]), float(sig[-1])],
+    }
+    if reference is not None:
+        ref = roi_std(reference, rois, roi_px, slice_axis=slice_axis)
+        out["reference_roi_std"] = [float(a) for a in ref]
+        out["reference_mean"] = float(ref.mean())
+        out["reference_sd"] = float(np.std(ref, ddof=1)) if len(rois) > 1 else 0.0
+        out["residual_roi_std"] = [[float(a) for a in resid[n]] for n in its]
+        out["residual_mean"] = [float(resid[n].mean()) for n in its]
+        out["residual_sd"] = [
+            float(np.std(resid[n], ddof=1)) if len(rois) > 1 else 0.0 for n in its
+        ]
+    return out
+
+
+def _roi_residual_std(u, reference, rois, roi_px, slice_axis) -> np.ndarray:
+    """Standard deviation of ``u − reference`` in each ROI (the noise left, anatomy removed)."""
+    a = _last(u, slice_axis)
+    b = _last(reference, slice_axis)
+    r = int(roi_px)
+    out = []
+    for q in rois:
+        win = (slice(q["i0"], q["i0"] + r), slice(q["j0"], q["j0"] + r), q["slice"])
+        out.append(float(np.std(np.asarray(a[win], np.float64) - np.asarray(b[win], np.float64))))
+    return np.array(out)
 
 
 # --------------------------------------------------------------------------- 2. masks
@@ -594,13 +915,12 @@ def breast_mask(
         )
     t = otsu_threshold(sample)
     sp = tuple(float(s) for s in np.asarray(spacing_mm)[_plane_axes(slice_axis)])
-    m = _last(cand & (v > t), slice_axis).copy()
-    st = _inplane_structure(1)
-    m = ndimage.binary_fill_holes(m, structure=st)
+    m = _fill_holes_inplane(_last(cand & (v > t), slice_axis))
     if opening_px > 0:
         r_mm = scale_length(opening_px, sp) * math.sqrt(sp[0] * sp[1])
         eroded = _inplane_edt(m, sp) > r_mm
-        m = m & (_inplane_edt(~eroded, sp) <= r_mm)
+        m &= _inplane_within(eroded, r_mm, sp)
+        del eroded
     lab, n = ndimage.label(m)
     if n == 0:
         raise ValueError(
@@ -612,7 +932,7 @@ def breast_mask(
         sizes = np.bincount(lab.reshape(-1))
         sizes[0] = 0
         m = lab == int(np.argmax(sizes))
-    m = ndimage.binary_fill_holes(m, structure=st)
+    m = _fill_holes_inplane(m)
     return np.moveaxis(m, 2, slice_axis), t
 
 
@@ -641,14 +961,17 @@ def _plane_axes(slice_axis: int) -> list[int]:
     return [a for a in range(3) if a != slice_axis]
 
 
-def local_std(values: np.ndarray, radius_px: float, *, slice_axis: int = 2) -> np.ndarray:
+def local_std(
+    values: np.ndarray, radius_px: float, *, slice_axis: int = 2, chunk: int = 16
+) -> np.ndarray:
     """Standard deviation over the in-plane disk of ``radius_px`` pixels (MATLAB ``stdfilt``).
 
     The seed's structuring element is a ``strel('ball', 6, 6)``; ``stdfilt`` uses
     its neighbourhood, the disk of radius 6 in the slice.  Edge pixels use
     replicated values.  Population standard deviation (``stdfilt`` uses the
     sample one, a factor sqrt(n / (n - 1)) = 1.004 for n = 113; irrelevant after
-    normalisation).
+    normalisation).  Sums in float64 about the volume's median, ``chunk`` slices at
+    a time (bounded memory).
 
     Returns
     -------
@@ -656,26 +979,139 @@ def local_std(values: np.ndarray, radius_px: float, *, slice_axis: int = 2) -> n
     """
     v = _last(values, slice_axis)
     c = float(np.median(v[::7, ::7, ::3]))
-    x = v.astype(np.float64) - c
+    out = np.empty(v.shape, dtype=np.float32)
+    for s0 in range(0, v.shape[2], chunk):  # bounded-memory slice chunks
+        out[:, :, s0 : s0 + chunk] = _local_std_block(v[:, :, s0 : s0 + chunk], radius_px, c)
+    return np.moveaxis(out, 2, slice_axis)
+
+
+def _local_std_block(v: np.ndarray, radius_px: float, c: float) -> np.ndarray:
+    """:func:`local_std` of a block of slices (slice axis last) about the level ``c``."""
+    x = np.asarray(v, dtype=np.float64) - c
     n = _disk_count(radius_px)
-    s1 = disk_sum(x, radius_px)
-    s2 = disk_sum(x * x, radius_px)
+    s1 = disk_sum(x, radius_px, chunk=x.shape[2])
+    s2 = disk_sum(x * x, radius_px, chunk=x.shape[2])
     var = np.maximum(s2 / n - (s1 / n) ** 2, 0.0)
-    return np.moveaxis(np.sqrt(var).astype(np.float32), 2, slice_axis)
+    return np.sqrt(var).astype(np.float32)
 
 
-def _depth_3d(mask_last: np.ndarray, spacing_last, chest_wall_first: bool = True) -> np.ndarray:
-    """3D distance (mm) of each mask voxel to the air, the chest-wall face not counting.
+def _disk_any(mask: np.ndarray, radius_px: float) -> np.ndarray:
+    """``disk_sum(mask, radius_px) > 0.5`` (the dilation by the in-plane disk) by
+    integer cumulative sums; ``mask`` (n0, n1, k) bool, slice axis last."""
+    rows = _disk_rows(radius_px)
+    m = max(abs(du) for du, _ in rows)
+    n0, n1, _ = mask.shape
+    p = np.pad(np.asarray(mask, dtype=bool), ((m, m), (m + 1, m), (0, 0)), mode="edge")
+    p[:, 0, :] = False  # the leading zero of the cumulative sum
+    c = np.cumsum(p, axis=1, dtype=np.int32)
+    acc = np.zeros(mask.shape, dtype=np.int32)
+    for du, w in rows:  # the disk's rows
+        rs = slice(m + du, m + du + n0)
+        acc += c[rs, m + 1 + w : m + 1 + w + n1, :]
+        acc -= c[rs, m - w : m - w + n1, :]
+    return acc > 0
+
+
+def _depth_3d(
+    mask_last: np.ndarray,
+    spacing_last,
+    chest_wall_first: bool = True,
+    max_mm: float | None = None,
+    chunk: int = 48,
+) -> np.ndarray:
+    """3D distance (mm, float32) of each mask voxel to the air, the chest-wall face not counting.
 
     ``mask_last`` has the slice axis last with the chest wall at index 0; the
     mask is continued behind it (its first slice repeated) as :mod:`phantomgen.synth`
     does for the truth's skin.
+
+    ``max_mm`` None: the exact transform (``distance_transform_edt`` of the whole
+    volume; memory about 60 bytes per voxel).  With ``max_mm``: distances up to
+    ``max_mm`` exactly; a deeper voxel gets a value above ``max_mm`` (the distance to
+    the nearest air voxel inside its window box) or ``+inf`` (every use compares the
+    depth with a few mm, so nothing changes):
+    the separable squared distance with windows of ``max_mm`` -- along the slice
+    axis the nearest air slice, then along axis 1 and axis 0 the minimum of
+    ``g + (Δ h)²`` over the window -- computed in float32 inside the mask's bounding
+    box (plus one air voxel), in chunks of ``chunk`` rows of axis 0 with a halo of the
+    axis-0 window.  A voxel whose nearest air voxel
+    is within ``max_mm`` has it inside all three windows, so its minimum is the
+    exact squared distance; at spacings that are binary fractions (0.25, 0.5 mm)
+    every term and sum is exact, and the float32 square root equals the rounded
+    float64 one, so the values equal the full transform's.
     """
     nb = 8
     ext = np.concatenate([np.repeat(mask_last[:, :, :1], nb, axis=2), mask_last], axis=2)
     ext = np.pad(ext, ((1, 1), (1, 1), (0, 1)))
-    d = ndimage.distance_transform_edt(ext, sampling=spacing_last)
-    return d[1:-1, 1:-1, nb:-1].astype(np.float32)
+    if max_mm is None:
+        d = ndimage.distance_transform_edt(ext, sampling=spacing_last)
+        return d[1:-1, 1:-1, nb:-1].astype(np.float32)
+    h = [float(x) for x in spacing_last]
+    kw = [int(math.floor(float(max_mm) / x + 1e-9)) for x in h]
+    c2 = [[np.float32((d * x) ** 2) for d in range(k + 1)] for k, x in zip(kw, h, strict=True)]
+    out = np.zeros(mask_last.shape, dtype=np.float32)
+    if not mask_last.any():
+        return out
+    # the mask's bounding box plus one air voxel each side (a farther air voxel is never
+    # nearer than the box's air face): voxels outside it are air, depth 0
+    box = []
+    for ax in range(3):
+        hit = np.flatnonzero(ext.any(axis=tuple(a for a in range(3) if a != ax)))
+        box.append((max(int(hit[0]) - 1, 0), min(int(hit[-1]) + 2, ext.shape[ax])))
+    ext = ext[box[0][0] : box[0][1], box[1][0] : box[1][1], box[2][0] : box[2][1]]
+    # the box in output coordinates (ext is out shifted by 1, 1, nb)
+    ob = [(box[0][0] - 1, box[0][1] - 1), (box[1][0] - 1, box[1][1] - 1)]
+    ob.append((box[2][0] - nb, box[2][1] - nb))
+    n0 = ext.shape[0]
+    inf = np.float32(np.inf)
+    for a in range(0, n0, chunk):  # output rows a..b-1 of the box, in bounded chunks
+        b = min(a + chunk, n0)
+        lo, hi = max(a - kw[0], 0), min(b + kw[0], n0)
+        e = ext[lo:hi]
+        # along the slice axis: squared distance to the nearest air voxel in the window
+        g = np.where(e, inf, np.float32(0))
+        air = ~e
+        for d in range(1, kw[2] + 1):
+            c = c2[2][d]
+            gv = g[:, :, :-d]
+            np.copyto(gv, c, where=air[:, :, d:] & (gv > c))
+            gv = g[:, :, d:]
+            np.copyto(gv, c, where=air[:, :, :-d] & (gv > c))
+        del air
+        # along axis 1
+        f = g.copy()
+        tmp = np.empty_like(g)
+        for d in range(1, kw[1] + 1):
+            c = c2[1][d]
+            np.add(g[:, d:], c, out=tmp[:, :-d])
+            np.minimum(f[:, :-d], tmp[:, :-d], out=f[:, :-d])
+            np.add(g[:, :-d], c, out=tmp[:, d:])
+            np.minimum(f[:, d:], tmp[:, d:], out=f[:, d:])
+        del g, tmp
+        # along axis 0, for the output rows only
+        o = a - lo
+        q = f[o : o + (b - a)].copy()
+        for d in range(1, kw[0] + 1):
+            c = c2[0][d]
+            t1 = min(b - a, hi - lo - o - d)  # rows with a neighbour d below
+            if t1 > 0:
+                np.minimum(q[:t1], f[o + d : o + d + t1] + c, out=q[:t1])
+            t0 = max(0, d - o)  # rows with a neighbour d above
+            if t0 < b - a:
+                np.minimum(q[t0:], f[o - d + t0 : o - d + (b - a)] + c, out=q[t0:])
+        del f
+        np.sqrt(q, out=q)
+        # the box rows / columns / slices that are voxels of the output
+        r0, r1 = max(ob[0][0] + a, 0), min(ob[0][0] + b, out.shape[0])
+        c0, c1 = max(ob[1][0], 0), min(ob[1][1], out.shape[1])
+        k0, k1 = max(ob[2][0], 0), min(ob[2][1], out.shape[2])
+        if r1 > r0 and c1 > c0 and k1 > k0:
+            out[r0:r1, c0:c1, k0:k1] = q[
+                r0 - ob[0][0] - a : r1 - ob[0][0] - a,
+                c0 - ob[1][0] : c1 - ob[1][0],
+                k0 - ob[2][0] : k1 - ob[2][0],
+            ]
+    return out
 
 
 def skin_mask(
@@ -688,6 +1124,7 @@ def skin_mask(
     depth_mm: np.ndarray | None = None,
     spacing_mm=SEED_SPACING_MM,
     slice_axis: int = 2,
+    chunk: int = 16,
 ) -> np.ndarray:
     """The skin mask: local std, normalised per slice, thresholded, dilated, kept near the air.
 
@@ -710,6 +1147,8 @@ def skin_mask(
         slice 0.
     spacing_mm : (3,) float
     slice_axis : int
+    chunk : int
+        Slices per block (all steps are per slice; bounded memory).
 
     Returns
     -------
@@ -719,18 +1158,22 @@ def skin_mask(
     sp = tuple(sp_all[_plane_axes(slice_axis)])
     r = scale_length(radius_px, sp)
     rd = scale_length(dilation_px, sp)
-    sd = _last(local_std(values, r, slice_axis=slice_axis), slice_axis)
-    mx = sd.max(axis=(0, 1), keepdims=True)
-    edge = sd > threshold * np.maximum(mx, 1e-12)
-    edge = disk_sum(edge.astype(np.float32), rd) > 0.5
+    v = _last(values, slice_axis)
     b = _last(breast, slice_axis)
+    band = (radius_px + dilation_px) * math.sqrt(SEED_SPACING_MM[0] * SEED_SPACING_MM[1])
     if depth_mm is None:
         sp_last = (sp[0], sp[1], float(sp_all[slice_axis]))
-        depth = _depth_3d(b, sp_last)
+        depth = _depth_3d(b, sp_last, max_mm=band)
     else:
         depth = _last(depth_mm, slice_axis)
-    band = (radius_px + dilation_px) * math.sqrt(SEED_SPACING_MM[0] * SEED_SPACING_MM[1])
-    out = edge & b & (depth <= band)
+    c = float(np.median(v[::7, ::7, ::3]))  # local_std's level
+    out = np.empty(v.shape, dtype=bool)
+    for s0 in range(0, v.shape[2], chunk):  # slice chunks: every step is per slice
+        ks = slice(s0, s0 + chunk)
+        sd = _local_std_block(v[:, :, ks], r, c)
+        mx = sd.max(axis=(0, 1), keepdims=True)
+        edge = _disk_any(sd > threshold * np.maximum(mx, 1e-12), rd)
+        out[:, :, ks] = edge & b[:, :, ks] & (depth[:, :, ks] <= band)
     return np.moveaxis(out, 2, slice_axis)
 
 
@@ -845,8 +1288,7 @@ def scatter_correction(
     keep = n_cover > 0
     prof = vals[:, keep].sum(axis=0) / n_cover[keep]
     final = np.polyfit(rg[keep], prof, degree, w=np.sqrt(n_cover[keep]))
-    corr = (np.polyval(final, r) - final[-1]).astype(np.float32)
-    out = np.where(b, v - corr, v).astype(np.float32)
+    out = _subtract_profile(v, b, r, final)
     info.update(
         coeffs_mm=[float(c) for c in final],
         slice_coeffs=[
@@ -907,10 +1349,23 @@ def _radius_map(
         cv = np.einsum("ijk,j->k", breast_last, w_, dtype=np.float64) / cnt
     cu = np.nan_to_num(cu)
     cv = np.nan_to_num(cv)
-    r = np.sqrt(
-        (u[:, None, None] - cu[None, None, :]) ** 2 + (w_[None, :, None] - cv[None, None, :]) ** 2
-    ).astype(np.float32)
+    du2 = (u[:, None, None] - cu[None, None, :]) ** 2
+    dv2 = (w_[None, :, None] - cv[None, None, :]) ** 2
+    r = np.empty(breast_last.shape, dtype=np.float32)
+    for a in range(0, n0, 32):  # rows in chunks: no full-volume float64 temporary
+        r[a : a + 32] = np.sqrt(du2[a : a + 32] + dv2).astype(np.float32)
     return r, cu, cv
+
+
+def _subtract_profile(v: np.ndarray, b: np.ndarray, r: np.ndarray, coef) -> np.ndarray:
+    """``where(b, v − (P(r) − P(0)), v)`` as float32, ``P`` the polynomial ``coef``
+    (highest power first); in chunks of rows, the same operations per voxel."""
+    out = np.empty(v.shape, dtype=np.float32)
+    for a in range(0, v.shape[0], 32):  # rows in chunks: bounded float64 temporaries
+        rows = slice(a, a + 32)
+        corr = (np.polyval(coef, r[rows]) - coef[-1]).astype(np.float32)
+        out[rows] = np.where(b[rows], v[rows] - corr, v[rows]).astype(np.float32)
+    return out
 
 
 def _lowest_peak(x: np.ndarray, smooth: float = 3.0, frac: float = 0.1) -> float:
@@ -1061,8 +1516,7 @@ def adipose_cupping_fit(
     sel = (e - m < k_select * sig[s]) & (e - m > -4.0 * sig[s])
     level = coef[-1] + _lowest_peak(e[sel]) if sel.sum() > 100 else coef[-1] + m
     sig = _lower_sigma(xc - level, s, ns)
-    corr = (np.polyval(coef, r) - coef[-1]).astype(np.float32)
-    out = np.where(b, v - corr, v).astype(np.float32)
+    out = _subtract_profile(v, b, r, coef)
     info.update(
         coeffs_mm=[float(c) for c in coef],
         adipose_level=float(level),
@@ -1293,7 +1747,7 @@ def remove_small_islands(mask: np.ndarray, min_px: float = 5.0, *, slice_axis: i
     lab, n = ndimage.label(m, structure=_inplane_structure(2))
     if n == 0:
         return np.array(mask, dtype=bool, copy=True)
-    size = np.bincount(lab.reshape(-1))
+    size = np.bincount(lab[lab > 0], minlength=n + 1)  # island pixels only: fast
     keep = size >= min_px
     keep[0] = False
     return np.moveaxis(keep[lab], 2, slice_axis)
@@ -1334,11 +1788,13 @@ _BRIDGE = _bridge_lut()
 
 def _ring_code(m: np.ndarray) -> np.ndarray:
     """(n0, n1, n2) uint8 code of the 8 in-plane neighbours (slice axis last, zero outside)."""
-    p = np.pad(m, ((1, 1), (1, 1), (0, 0)))
+    p = np.pad(np.asarray(m, dtype=bool), ((1, 1), (1, 1), (0, 0))).view(np.uint8)
     n0, n1 = m.shape[:2]
     code = np.zeros(m.shape, dtype=np.uint8)
-    for k, (di, dj) in enumerate(_RING):
-        code |= p[1 + di : 1 + di + n0, 1 + dj : 1 + dj + n1, :].astype(np.uint8) << k
+    tmp = np.empty(m.shape, dtype=np.uint8)
+    for k, (di, dj) in enumerate(_RING):  # the 8 neighbours, one bit each
+        np.left_shift(p[1 + di : 1 + di + n0, 1 + dj : 1 + dj + n1, :], k, out=tmp)
+        code |= tmp
     return code
 
 
@@ -1395,15 +1851,24 @@ def _bridge_reference(m2d: np.ndarray) -> np.ndarray:
 # --------------------------------------------------------------------------- 7. connection
 
 
-def island_shapes(labels_last: np.ndarray, n: int, spacing_plane=(1.0, 1.0)) -> dict:
+def island_shapes(
+    labels_last: np.ndarray, n: int, spacing_plane=(1.0, 1.0), *, only: np.ndarray | None = None
+) -> dict:
     """Area, centroid, eccentricity and orientation of in-plane islands (``regionprops``).
 
     Second moments per label by ``bincount`` (pixel units, MATLAB's ``+ 1/12`` per
     axis for the pixel's own extent).  ``eccentricity = sqrt(1 − λ₂/λ₁)``,
     ``major = 4 sqrt(λ₁)``, ``direction`` the unit major axis in (axis 0, axis 1)
     pixel coordinates.  Arrays of length ``n + 1`` (index 0 is the background).
+    ``only`` ((n + 1,) bool): measure these labels only (the same sums, in the same
+    order, as for all); the others' entries are those of an empty label.
     """
-    idx = np.flatnonzero(labels_last)
+    if only is None:
+        idx = np.flatnonzero(labels_last)
+    else:
+        keep = np.asarray(only, dtype=bool).copy()
+        keep[0] = False
+        idx = np.flatnonzero(keep[labels_last])
     lab = labels_last.reshape(-1)[idx]
     i, j, k = np.unravel_index(idx, labels_last.shape)
     cnt = np.bincount(lab, minlength=n + 1).astype(np.float64)
@@ -1465,10 +1930,11 @@ def ellipsoidal_connection(
     if n == 0:
         res = np.moveaxis(out, 2, slice_axis)
         return (res, info) if return_info else res
-    sh = island_shapes(lab, n)
-    cand = np.flatnonzero(
-        (sh["area"] < max_area_px) & (sh["eccentricity"] > eccentricity) & (sh["area"] > 0)
-    )
+    area = np.bincount(lab[lab > 0], minlength=n + 1)  # island pixels only: fast
+    small = (area < max_area_px) & (area > 0)
+    small[0] = False
+    sh = island_shapes(lab, n, only=small)  # moments of the small islands only
+    cand = np.flatnonzero(small & (sh["eccentricity"] > eccentricity))
     info["candidates"] = int(cand.size)
     if cand.size:
         d = sh["direction"][cand]  # (c, 2)
@@ -1528,6 +1994,7 @@ def ladder_fill(
     distinct: bool = True,
     slice_axis: int = 2,
     return_info: bool = False,
+    chunk: int = 16,
 ):
     """Targeted region growing: fill short "ladders" between islands.
 
@@ -1541,6 +2008,11 @@ def ladder_fill(
     ``steps_forward + steps_backward − 1`` is at most ``max_ladder_px`` and, with
     ``distinct`` (the seed's "joined together separated islands"), the two ends
     belong to different islands of the slice.
+
+    Computed ``chunk`` slices at a time, only for the background pixels with tissue
+    in the ``(2M + 1)²`` box around them (the others cannot be reached): the label
+    image is padded by ``M`` zeros and each step's label gathered at the candidates'
+    flat indices plus the step's offset.
 
     Returns
     -------
@@ -1557,31 +2029,87 @@ def ladder_fill(
     i0, i1 = max(nz[0].min() - M, 0), min(nz[0].max() + M + 1, m.shape[0])
     j0, j1 = max(nz[1].min() - M, 0), min(nz[1].max() + M + 1, m.shape[1])
     ks = np.flatnonzero(m.any(axis=(0, 1)))
-    k0, k1 = ks.min(), ks.max() + 1
-    sub = m[i0:i1, j0:j1, k0:k1]
-    lab, _ = ndimage.label(sub, structure=_inplane_structure(2))
-    bg = ~sub
-    fill = np.zeros(sub.shape, dtype=bool)
-    for ang in angles_deg:  # 18 directions
-        off = _line_offsets(ang, M)
-        hits = []
-        for sign in (1, -1):
-            first = np.zeros(sub.shape, dtype=lab.dtype)
-            steps = np.zeros(sub.shape, dtype=np.int8)
+    offs = [_line_offsets(ang, M) for ang in angles_deg]
+    filled = 0
+    for c0 in range(int(ks.min()), int(ks.max()) + 1, max(1, int(chunk))):  # slice chunks
+        c1 = min(c0 + int(chunk), int(ks.max()) + 1)
+        sub = np.ascontiguousarray(m[i0:i1, j0:j1, c0:c1])
+        if not sub.any():
+            continue
+        lab, _ = ndimage.label(sub, structure=_inplane_structure(2))
+        ci, cj, ck = np.nonzero(_ladder_candidates(sub, M))
+        if ci.size == 0:
+            continue
+        lp = np.pad(lab, ((M, M), (M, M), (0, 0)))  # 0 outside: no tissue there
+        del lab
+        flat = lp.reshape(-1)
+        st0, st1 = lp.shape[1] * lp.shape[2], lp.shape[2]
+        base = ((ci + M) * lp.shape[1] + (cj + M)) * lp.shape[2] + ck
+        fill = np.zeros(base.size, dtype=bool)
+        for off in offs:  # 18 directions
+            step_off = [int(off[s, 0]) * st0 + int(off[s, 1]) * st1 for s in range(M)]
+            # forward: the first island pixel within M steps (the still searching shrink)
+            f1 = np.zeros(base.size, dtype=lp.dtype)
+            s1 = np.zeros(base.size, dtype=np.int16)
+            ids = np.arange(base.size)
+            pos = base
             for s in range(M):  # steps along the ladder
-                got = _shifted(lab, sign * off[s, 0], sign * off[s, 1])
-                new = (first == 0) & (got > 0)
-                first[new] = got[new]
-                steps[new] = s + 1
-            hits.append((first, steps))
-        (f1, s1), (f2, s2) = hits
-        ok = bg & (f1 > 0) & (f2 > 0) & (s1.astype(np.int16) + s2 - 1 <= M)
-        if distinct:
-            ok &= f1 != f2
-        fill |= ok
-    out[i0:i1, j0:j1, k0:k1] |= fill
+                got = flat[pos + step_off[s]]
+                hit = got > 0
+                f1[ids[hit]] = got[hit]
+                s1[ids[hit]] = s + 1
+                miss = ~hit
+                ids, pos = ids[miss], pos[miss]
+            # backward, only from a forward hit and within the remaining length
+            ids = np.flatnonzero(s1)
+            pos = base[ids]
+            left = (M + 1 - s1[ids]).astype(np.int16)  # backward steps allowed
+            for s in range(M):
+                got = flat[pos - step_off[s]]
+                hit = got > 0
+                if distinct:
+                    ok = hit & (got != f1[ids])
+                else:
+                    ok = hit
+                fill[ids[ok]] = True
+                go = ~hit & (left > s + 1)
+                ids, pos, left = ids[go], pos[go], left[go]
+        del lp, flat
+        out[i0 + ci[fill], j0 + cj[fill], c0 + ck[fill]] = True
+        filled += int(fill.sum())
     res = np.moveaxis(out, 2, slice_axis)
-    return (res, {"filled": int(fill.sum())}) if return_info else res
+    return (res, {"filled": filled}) if return_info else res
+
+
+def _ladder_candidates(sub: np.ndarray, M: int) -> np.ndarray:
+    """Background pixels that a ladder of at most ``M`` steps can reach (a superset).
+
+    Every direction of :data:`LADDER_ANGLES_DEG` steps at most ``M`` pixels along
+    each axis and its two ends lie on opposite sides of the pixel: for |angle| <= 45°
+    one end in columns ``j+1..j+M`` and the other in ``j−M..j−1`` (rows within
+    ``M``), for |angle| >= 45° likewise in rows.  So a fillable pixel has tissue in
+    both the left and right boxes or in both the upper and lower ones.
+    """
+    t = sub.view(np.uint8)
+    out = np.zeros(sub.shape, dtype=bool)
+    for ax in (0, 1):  # the side boxes along axis 1 (rows within M), then along axis 0
+        band = ndimage.maximum_filter1d(t, 2 * M + 1, axis=ax, mode="constant")
+        side = 1 - ax  # the axis along which the two boxes lie
+        pad = [(0, 0)] * 3
+        pad[side] = (M + 1, M)
+        c = np.cumsum(np.pad(band, pad), axis=side, dtype=np.int32)
+        n = sub.shape[side]
+
+        def seg(a, b, side=side, c=c, n=n):  # sum over positions j + a .. j + b - 1
+            idx = [slice(None)] * 3
+            idx[side] = slice(M + 1 + b - 1, M + 1 + b - 1 + n)
+            hi = c[tuple(idx)]
+            idx[side] = slice(M + a, M + a + n)
+            return hi - c[tuple(idx)]
+
+        out |= (seg(1, M + 1) > 0) & (seg(-M, 0) > 0)
+        del band, c
+    return out & ~sub
 
 
 def _ladder_reference(m2d: np.ndarray, max_ladder_px: int, angles_deg, distinct=True):
@@ -1666,18 +2194,23 @@ def volumetric_pass(
     for ax in _plane_axes(slice_axis):  # the two other planes
         pl = _plane_axes(ax)
         spp, ssp = sp[pl], seed_sp[pl]
-        m = _plane_pass(
-            m,
+        # the planes' normal last, in a contiguous copy (a layout change only: every
+        # step works on the plane's pixels in the same logical order)
+        mt = np.ascontiguousarray(np.moveaxis(m, ax, 2))
+        mt = _plane_pass(
+            mt,
             island_px=scale_area(island_px, spp, ssp) if island_px else 0,
             do_bridge=do_bridge,
             ecc=eccentricity,
             area=scale_area(max_area_px, spp, ssp),
             line=scale_length(line_px, spp, ssp),
             ladder=int(round(scale_length(ladder_px, spp, ssp))),
-            slice_axis=ax,
+            slice_axis=2,
             info=info,
             tag=f"axis{ax}",
         )
+        m = np.ascontiguousarray(np.moveaxis(mt, 2, ax))
+        del mt
     return (m, info) if return_info else m
 
 
@@ -1979,7 +2512,7 @@ def segment_volume(
         "flipped_chest_wall_first": flip,
     }
     rec["breast_mask"] = {"otsu_threshold": otsu, "voxels": int(breast.sum())}
-    depth = _depth_3d(breast, sp)
+    depth = _depth_3d(breast, sp, max_mm=_depth_limit_mm(p))
     if keep_steps:
         steps["breast"] = breast
 
@@ -2031,6 +2564,7 @@ def segment_volume(
     if keep_steps:
         steps["corrected"] = vc
         steps["scatter_info"] = sc_info
+    del v  # the denoised volume is not needed after the correction (vc may be it)
 
     # 4. skin mask
     step("skin_mask")
@@ -2063,7 +2597,7 @@ def segment_volume(
         fraction=p.threshold_fraction,
         glandular_quantile=p.glandular_quantile,
     )
-    x_mm = org[2] + sp[2] * np.arange(v.shape[2])
+    x_mm = org[2] + sp[2] * np.arange(vc.shape[2])
     sig["slice_position_mm"] = [float(a) for a in (x_mm[::-1] if flip else x_mm)]
     rec["threshold_signal"] = sig
     dense = classify_slices(vc, breast, np.asarray(sig["applied"]), slice_axis=2)
@@ -2079,15 +2613,24 @@ def segment_volume(
 
     # 7. islands and bridging
     step("islands_bridge")
+    changes: dict = {"initial": int(np.count_nonzero(fgt))}
+    before = fgt
     fgt = remove_small_islands(fgt, scale_area(p.island_min_px, sp[:2]), slice_axis=2)
+    changes["islands"] = _changed(before, fgt)
+    if keep_steps:
+        steps["fgt_no_islands"] = fgt
     if p.bridge:
+        before = fgt
         fgt = bridge(fgt, slice_axis=2)
+        changes["bridge"] = _changed(before, fgt)
     if keep_steps:
         steps["fgt_islands"] = fgt
 
+    inside = breast & ~skin  # FGT stays in the breast, out of the skin
     # 8. ellipsoidal connection
     step("ellipsoidal_connection")
     info_ec = {"candidates": 0, "joined": 0}
+    before = fgt
     if p.ellipse_connection:
         fgt, info_ec = ellipsoidal_connection(
             fgt,
@@ -2097,7 +2640,8 @@ def segment_volume(
             slice_axis=2,
             return_info=True,
         )
-    fgt &= breast & ~skin
+    fgt = fgt & inside  # a new array: `before` and the kept steps stay as they were
+    changes["ellipsoidal_connection"] = _changed(before, fgt)
     rec["ellipsoidal_connection"] = info_ec
     if keep_steps:
         steps["fgt_ellipse"] = fgt
@@ -2105,6 +2649,7 @@ def segment_volume(
     # 9. targeted region growing
     step("region_growing")
     info_rg = {"filled": 0}
+    before = fgt
     if p.region_growing:
         fgt, info_rg = ladder_fill(
             fgt,
@@ -2112,7 +2657,8 @@ def segment_volume(
             slice_axis=2,
             return_info=True,
         )
-    fgt &= breast & ~skin
+    fgt = fgt & inside  # a new array: `before` and the kept steps stay as they were
+    changes["region_growing"] = _changed(before, fgt)
     rec["region_growing"] = info_rg
     if keep_steps:
         steps["fgt_ladder"] = fgt
@@ -2120,6 +2666,7 @@ def segment_volume(
     # 10. volumetric processing
     step("volumetric")
     info_vol: dict = {}
+    before = fgt
     if p.volumetric:
         fgt, info_vol = volumetric_pass(
             fgt,
@@ -2133,14 +2680,18 @@ def segment_volume(
             do_bridge=p.bridge,
             return_info=True,
         )
-    fgt &= breast & ~skin
+    fgt = fgt & inside  # a new array: `before` and the kept steps stay as they were
+    changes["volumetric"] = _changed(before, fgt)
+    changes["final"] = int(np.count_nonzero(fgt))
+    del before, inside
     rec["volumetric"] = info_vol
+    rec["fgt_changes"] = changes
     if keep_steps:
         steps["fgt_volumetric"] = fgt
 
     # 11. adipose and FGT levels
     step("adipose_fgt_levels")
-    labels = np.zeros(v.shape, dtype=np.uint8)
+    labels = np.zeros(vc.shape, dtype=np.uint8)
     labels[breast] = 2
     labels[skin] = 1
     lv, edges = fgt_levels(
@@ -2163,7 +2714,7 @@ def segment_volume(
     }
     origin_out = (org[0], org[1], org[2])
     label_vol = LabelVolume(labels, sp, origin_out)
-    del vc, v
+    del vc
 
     # 12. surfaces
     step("surfaces")
@@ -2196,6 +2747,22 @@ def segment_volume(
     if phantom is not None:
         phantom = SurfacePhantom(phantom.surfaces, label_vol, _provenance(rec))
     return SegmentResult(label_vol, phantom, rec, steps)
+
+
+def _depth_limit_mm(p: SegmentParams) -> float:
+    """The largest depth below the surface that any step compares with (mm): the skin
+    band of :func:`skin_mask`, the scatter fits' margin, the partial-volume rim."""
+    seed_pix = math.sqrt(SEED_SPACING_MM[0] * SEED_SPACING_MM[1])
+    px = max(p.skin_std_radius_px + p.skin_dilation_px, p.scatter_margin_px, p.skin_rim_px)
+    return float(px * seed_pix)
+
+
+def _changed(before: np.ndarray, after: np.ndarray) -> dict:
+    """Voxels a step set (``added``) and cleared (``removed``) in a boolean mask."""
+    return {
+        "added": int(np.count_nonzero(after & ~before)),
+        "removed": int(np.count_nonzero(before & ~after)),
+    }
 
 
 def _provenance(rec: dict) -> dict:
