@@ -20,6 +20,35 @@ def closed_form(nu, s):
     return t, mu * (s * s - t * t) / s
 
 
+def pushed_cube(force_n):
+    """A 3×3×3-cell cube fixed at z = 0 whose top nodes carry ``force_n`` (3,) N each."""
+    mesh = box_mesh((3, 3, 3), size=(H, H, H))
+    X = mesh.nodes
+    top = np.flatnonzero(X[:, 2] > H - 1e-9)
+    bot = np.flatnonzero(X[:, 2] < 1e-9)
+    return Problem(
+        mesh,
+        {0: NeoHookean.from_E_nu(E_KPA, 0.49)},
+        fixed=bot,
+        forces=(top, np.tile(force_n, (len(top), 1))),
+    )
+
+
+def pressed_half_ellipsoid(nu, h=25.0):
+    """A half-ellipsoid (chest wall x = 0 on rollers) between plates that halve its height."""
+    mesh = half_ellipsoid_mesh((30.0, 40.0, h), n=3)
+    planes = [
+        RigidPlane((0, 0, -h), (0, 0, 1), (0, 0, h / 2), name="support"),
+        RigidPlane((0, 0, h), (0, 0, -1), (0, 0, -h / 2), name="paddle"),
+    ]
+    return Problem(
+        mesh,
+        {0: NeoHookean.from_E_nu(E_KPA, nu)},
+        rollers=[(np.flatnonzero(mesh.nodes[:, 0] < 1e-9), (1, 0, 0))],
+        planes=planes,
+    )
+
+
 def test_closed_form_reference_numbers():
     t, P = closed_form(0.49, 0.5)
     assert (round(t, 4), round(P, 3)) == (1.4004, -5.742)
@@ -104,16 +133,7 @@ def test_patch_test_affine_field_is_exact():
 
 
 def test_newton_converges_quadratically():
-    mesh = box_mesh((3, 3, 3), size=(H, H, H))
-    X = mesh.nodes
-    top = np.flatnonzero(X[:, 2] > H - 1e-9)
-    bot = np.flatnonzero(X[:, 2] < 1e-9)
-    pr = Problem(
-        mesh,
-        {0: NeoHookean.from_E_nu(E_KPA, 0.49)},
-        fixed=bot,
-        forces=(top, np.tile([2e-4, 0.0, -3e-4], (len(top), 1))),
-    )  # N, shear + push
+    pr = pushed_cube([2e-4, 0.0, -3e-4])  # N, shear + push
     # the displacement-only Newton (mixed=False); the mixed default is tested below
     r = solve(pr, steps=1, tol=1e-12, energy_tol=1e-20, max_iter=12, mixed=False)
     res = np.array(r.history[0]["residuals"])
@@ -125,16 +145,8 @@ def test_newton_converges_quadratically():
 
 
 def test_mixed_newton_converges_quadratically_in_fewer_iterations():
-    mesh = box_mesh((3, 3, 3), size=(H, H, H))
-    X = mesh.nodes
-    top = np.flatnonzero(X[:, 2] > H - 1e-9)
-    bot = np.flatnonzero(X[:, 2] < 1e-9)
-    pr = Problem(
-        mesh,
-        {0: NeoHookean.from_E_nu(E_KPA, 0.49)},
-        fixed=bot,
-        forces=(top, np.tile([2e-3, 0.0, -3e-3], (len(top), 1))),
-    )  # N: ten times the load above, so that more iterates lie in the quadratic range
+    # N: ten times the load above, so that more iterates lie in the quadratic range
+    pr = pushed_cube([2e-3, 0.0, -3e-3])
     kw = dict(steps=1, tol=1e-12, energy_tol=1e-20, max_iter=12)
     r = solve(pr, **kw)
     res = np.array(r.history[0]["residuals"])
@@ -151,19 +163,8 @@ def test_plate_compression_newton_iteration_budget():
     """Regression guard for the mixed Newton + semi-smooth contact set: a half-ellipsoid
     compressed to 50 % at ν = 0.499 took 21 steps / 148 factorizations with the
     displacement Newton and ring-by-ring contact growth, 6 steps / 27 now."""
-    mesh = half_ellipsoid_mesh((30.0, 40.0, 25.0), n=3)
-    X = mesh.nodes
     h = 25.0
-    planes = [
-        RigidPlane((0, 0, -h), (0, 0, 1), (0, 0, h / 2), name="support"),
-        RigidPlane((0, 0, h), (0, 0, -1), (0, 0, -h / 2), name="paddle"),
-    ]
-    pr = Problem(
-        mesh,
-        {0: NeoHookean.from_E_nu(E_KPA, 0.499)},
-        rollers=[(np.flatnonzero(X[:, 0] < 1e-9), (1, 0, 0))],
-        planes=planes,
-    )
+    pr = pressed_half_ellipsoid(0.499, h)
     r = solve(pr)
     its = sum(e["iterations"] or 0 for e in r.history)
     assert its <= 40 and r.history[-1]["factorizations"] <= 40
@@ -179,19 +180,9 @@ def test_plate_compression_newton_iteration_budget():
 
 
 def test_volume_is_preserved_at_nu_04999_under_50_percent_compression():
-    mesh = half_ellipsoid_mesh((30.0, 40.0, 25.0), n=3)
-    X = mesh.nodes
     h = 25.0
-    planes = [
-        RigidPlane((0, 0, -h), (0, 0, 1), (0, 0, h / 2), name="support"),
-        RigidPlane((0, 0, h), (0, 0, -1), (0, 0, -h / 2), name="paddle"),
-    ]
-    pr = Problem(
-        mesh,
-        {0: NeoHookean.from_E_nu(E_KPA, 0.4999)},
-        rollers=[(np.flatnonzero(X[:, 0] < 1e-9), (1, 0, 0))],
-        planes=planes,
-    )
+    pr = pressed_half_ellipsoid(0.4999, h)
+    mesh, X = pr.mesh, pr.mesh.nodes
     nodes_before = mesh.nodes.copy()
     r = solve(pr, steps=8)
     V0 = mesh.volumes.sum()
@@ -326,16 +317,7 @@ def test_gmres_against_dense_solve():
 
 def test_pardiso_reuses_factorizations_with_the_same_answer():
     pytest.importorskip("pypardiso")
-    mesh = box_mesh((3, 3, 3), size=(H, H, H))
-    X = mesh.nodes
-    top = np.flatnonzero(X[:, 2] > H - 1e-9)
-    bot = np.flatnonzero(X[:, 2] < 1e-9)
-    pr = Problem(
-        mesh,
-        {0: NeoHookean.from_E_nu(E_KPA, 0.49)},
-        fixed=bot,
-        forces=(top, np.tile([2e-4, 0.0, -3e-4], (len(top), 1))),
-    )
+    pr = pushed_cube([2e-4, 0.0, -3e-4])
     r = solve(pr, steps=2, linear="pardiso")
     its = sum(e["iterations"] for e in r.history)
     # constraints never change here: after the first factorization most Newton updates are
