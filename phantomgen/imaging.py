@@ -294,6 +294,7 @@ def simulate(
     flat_ref = float(mean_signal_e(model, e, spectrum.fluence, np.zeros((len(e), 1, 1)))[0, 0])
     sid = geometry.source_to_detector_mm
     flat_sid = flat_ref * (spectrum.distance_mm / sid) ** 2
+    mom_c = None
     if settings.mas is None:
         mom_c = expected_moments(model, spectrum, dmu, lengths_c, central, 1.0)
         per_ugy = flat_sid / spectrum.air_kerma_ugy_per_mas(sid)
@@ -313,7 +314,16 @@ def simulate(
         t0 = time.perf_counter()
         lengths = lengths_c if view is central else stacked_path_lengths(phantom, view)
         breast = lengths[0] > 0
-        mom = expected_moments(model, spectrum, dmu, lengths, view, mas_view)
+        if view is central and mom_c is not None:
+            # every moment is linear in the mAs: the AEC's 1 mAs evaluation scales
+            mom = SignalMoments(
+                mom_c.incident_photons * mas_view,
+                mom_c.absorbed_photons * mas_view,
+                mom_c.mean_e * mas_view,
+                mom_c.var_e * mas_view,
+            )
+        else:
+            mom = expected_moments(model, spectrum, dmu, lengths, view, mas_view)
         det = detect_from_moments(
             model,
             mom,
