@@ -73,6 +73,18 @@ VARIANTS = {
 }
 
 
+def _subject_header(name, volume_ml, gf, seed, ct_seed, ct):
+    """The fields that identify a subject and its simulated CT in every record."""
+    return {
+        "subject": name,
+        "volume_ml": volume_ml,
+        "glandular_fraction_requested": gf,
+        "seed": seed,
+        "ct_seed": ct_seed,
+        "ct_shape": list(ct.shape),
+    }
+
+
 def run_subject(name, volume_ml, gf, seed, overrides=None, ct_seed=1):
     t0 = time.perf_counter()
     sp = SubjectParams.draw(seed, volume_ml=volume_ml, glandular_fraction=gf)
@@ -86,12 +98,7 @@ def run_subject(name, volume_ml, gf, seed, overrides=None, ct_seed=1):
     rec = res.record
     ev = rec["evaluation"]
     return {
-        "subject": name,
-        "volume_ml": volume_ml,
-        "glandular_fraction_requested": gf,
-        "seed": seed,
-        "ct_seed": ct_seed,
-        "ct_shape": list(ct.shape),
+        **_subject_header(name, volume_ml, gf, seed, ct_seed, ct),
         "overrides": overrides or {},
         "dice": ev["dice"],
         "glandular_fraction": ev["glandular_fraction"],
@@ -156,12 +163,7 @@ def run_roi_noise(name, volume_ml, gf, seed, ct_seed=1, roi_seed=0):
     tab["roi_slice_x_mm"] = [float(x_mm[r["slice"]]) for r in tab["rois"]]
     tab["simulated_noise_sigma_at_rois"] = [float(sig_ct[r["slice"]]) for r in tab["rois"]]
     return {
-        "subject": name,
-        "volume_ml": volume_ml,
-        "glandular_fraction_requested": gf,
-        "seed": seed,
-        "ct_seed": ct_seed,
-        "ct_shape": list(ct.shape),
+        **_subject_header(name, volume_ml, gf, seed, ct_seed, ct),
         "table": tab,
         "timing_s": {"prepare": t_prep, "table": time.perf_counter() - t0},
     }
