@@ -26,12 +26,13 @@ def _atomic(path, write):
         raise
 
 
-def write_vtu(path, mesh, result=None, deformed: bool = False) -> None:
+def write_vtu(path, mesh, result=None, deformed: bool = False, extra_cell_data=None) -> None:
     """Write the mesh (and a result's fields) as a VTU file (meshio).
 
     Point data: displacement (mm), reaction (N), J_nodal, contact_pressure_kpa (sum over
     planes); cell data: material, J, pressure_kpa, cauchy_stress (9 components, kPa),
-    von_mises_kpa.  ``deformed=True`` writes current instead of reference coordinates.
+    von_mises_kpa, plus any ``extra_cell_data`` given ({name: (m,) or (m, k) array}).
+    ``deformed=True`` writes current instead of reference coordinates.
     """
     import meshio
 
@@ -51,6 +52,13 @@ def write_vtu(path, mesh, result=None, deformed: bool = False) -> None:
         cell_data["pressure_kpa"] = [np.asarray(result.pressure_kpa)]
         cell_data["cauchy_stress"] = [s.reshape(-1, 9)]
         cell_data["von_mises_kpa"] = [np.sqrt(1.5 * np.einsum("mij,mij->m", dev, dev))]
+    for name, arr in (extra_cell_data or {}).items():
+        arr = np.asarray(arr)
+        if len(arr) != len(mesh.tets):
+            raise ValueError(
+                f"extra_cell_data[{name!r}] has {len(arr)} rows for {len(mesh.tets)} tets"
+            )
+        cell_data[name] = [arr]
     m = meshio.Mesh(
         pts, [("tetra", np.asarray(mesh.tets))], point_data=point_data, cell_data=cell_data
     )

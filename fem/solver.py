@@ -540,6 +540,7 @@ def solve(
     mixed: bool = True,
     progress: Callable[[dict], None] | None = None,
     checkpoint: str | os.PathLike | None = None,
+    stop: Callable[[dict], bool] | None = None,
 ) -> Result:
     """Solve ``problem`` by Newton–Raphson with line search and adaptive load steps.
 
@@ -576,7 +577,12 @@ def solve(
         node re-enters, then only near equilibrium.  ``False``: displacement-only Newton and
         the conservative release (the earlier behaviour, kept for comparison).
     progress : callable(dict) or None
-        Called with each step's history entry.
+        Called with each step's history entry.  A converged step's entry holds
+        ``plane_forces`` ((p,) N, compressive > 0: the normal contact force on each plane)
+        and ``plane_offsets`` ((p,) mm: how far each plane has travelled along its normal).
+    stop : callable(dict) -> bool, or None
+        Called with each converged step's entry; when it returns True the solve ends there
+        (``Result.load`` < 1, ``converged`` True) — e.g. once a plate force is reached.
     checkpoint : path or None
         Where to save the last converged state if the solve fails (default: a new file in
         the temporary directory).  The raised :class:`FEMError` names it.
@@ -859,10 +865,17 @@ def solve(
             time_s=time.perf_counter() - ts,
             factorizations=lin.factorizations,
             status="converged",
+            plane_forces=[
+                float((ev_conv["r"][a] @ np.asarray(p.normal)).sum()) / MN_PER_N
+                for p, a in zip(problem.planes, active, strict=True)
+            ],
+            plane_offsets=[float(load * np.dot(p.travel, p.normal)) for p in problem.planes],
         )
         history.append(entry)
         if progress:
             progress(entry)
+        if stop is not None and stop(entry):
+            break
         if its <= easy_iterations:
             dload = min(dload * 1.5, max_dload)
     res = _result(s, cons, u, load, active, ev_conv, history, True, None, t0, lin)

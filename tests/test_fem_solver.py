@@ -325,3 +325,31 @@ def test_pardiso_reuses_factorizations_with_the_same_answer():
     assert r.history[-1]["factorizations"] < its
     ref = solve(pr, steps=2, linear="scipy")
     np.testing.assert_allclose(r.displacement, ref.displacement, atol=1e-8 * H)
+
+
+def test_history_forces_and_stop_callback():
+    pr = pressed_half_ellipsoid(0.49)
+    full = solve(pr, steps=4)
+    ok = [h for h in full.history if h["status"] == "converged"]
+    # the last step's plane forces are the result's (normal components, compressive > 0)
+    assert ok[-1]["plane_forces"][1] == pytest.approx(-full.plane_forces[1][2], rel=1e-12)
+    assert ok[-1]["plane_forces"][0] == pytest.approx(full.plane_forces[0][2], rel=1e-12)
+    assert ok[-1]["plane_offsets"] == pytest.approx([12.5, 12.5])
+    f = [h["plane_forces"][1] for h in ok]
+    assert all(b > a for a, b in zip(f, f[1:], strict=False))  # stiffening under compression
+    # stop once the paddle force passes a force between two steps: the state of that step
+    half = 0.5 * (f[-3] + f[-2])
+    part = solve(pr, steps=4, stop=lambda e: e["plane_forces"][1] >= half)
+    assert part.converged and part.load < 1.0
+    assert part.history[-1]["plane_forces"][1] >= half
+    assert [h["plane_forces"][1] for h in part.history if h["status"] == "converged"][-2] < half
+
+
+def test_vtu_extra_cell_data(tmp_path):
+    meshio = pytest.importorskip("meshio")
+    mesh = box_mesh((1, 1, 1), size=(H, H, H))
+    write_vtu(tmp_path / "m.vtu", mesh, extra_cell_data={"fraction": np.arange(mesh.n_tets)})
+    back = meshio.read(tmp_path / "m.vtu")
+    np.testing.assert_array_equal(back.cell_data["fraction"][0], np.arange(mesh.n_tets))
+    with pytest.raises(ValueError, match="rows for"):
+        write_vtu(tmp_path / "m.vtu", mesh, extra_cell_data={"bad": np.zeros(2)})
