@@ -36,21 +36,131 @@ def cmd_synth(args) -> int:
     return 0
 
 
+def _fe_options(args, thickness=None, force=None):
+    from phantomgen.compress_fe import FEOptions
+
+    return FEOptions(
+        thickness_mm=thickness,
+        force_n=force,
+        view=args.view,
+        mlo_angle_deg=args.mlo_angle,
+        chest_wall=args.chest_wall,
+        gravity=args.gravity,
+        mesher=args.mesher,
+        target_tets=args.target_tets,
+        material_source=args.material_source,
+        mechanics=args.materials,
+        steps=args.steps,
+    )
+
+
+def _fe_progress():
+    from tqdm import tqdm
+
+    bar = tqdm(total=1.0, desc="FE", unit="load", bar_format="{l_bar}{bar}| {n:.2f}/1 [{elapsed}]")
+
+    def report(stage: str, info: dict) -> None:
+        if stage == "solve":
+            if info.get("status") == "converged":
+                bar.n = float(info["load"])
+                bar.set_postfix(force_N=f"{info['plane_forces'][1]:.1f}")
+                bar.refresh()
+        else:
+            bar.set_description(f"FE {stage}")
+            bar.refresh()
+
+    return report, bar
+
+
 def cmd_compress(args) -> int:
     from phantomgen._io import atomic_write_json
     from phantomgen.compress import compress_simple
     from phantomgen.phantom import read_phantom, write_phantom
 
     phantom = read_phantom(args.phantom)
-    if args.model != "simple":
-        raise SystemExit(f"phantomgen compress: model {args.model!r} is not available yet")
-    compressed, record = compress_simple(phantom, args.thickness, args.view, args.mlo_angle)
-    write_phantom(compressed, args.out)
-    atomic_write_json(Path(args.out) / "compression.json", record)
+    if (args.thickness is None) == (args.force is None):
+        raise SystemExit("phantomgen compress: give exactly one of --thickness MM or --force N")
+    if args.model == "simple":
+        if args.thickness is None:
+            raise SystemExit(
+                "phantomgen compress: the simple model has no forces; give --thickness MM "
+                "(or use --model fe for --force)"
+            )
+        compressed, record = compress_simple(phantom, args.thickness, args.view, args.mlo_angle)
+        write_phantom(compressed, args.out)
+        atomic_write_json(Path(args.out) / "compression.json", record)
+        print(
+            f"compressed to {record['thickness_reached_mm']:.3f} mm "
+            f"(volume change {record['max_abs_relative_volume_change']:.2e}); wrote {args.out}"
+        )
+        return 0
+    from phantomgen.compress_fe import compress_fe, write_fe_compression
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    report, bar = _fe_progress()
+    try:
+        res = compress_fe(
+            phantom,
+            _fe_options(args, args.thickness, args.force),
+            progress=report,
+            checkpoint=out / "fe_last_converged.npz",
+        )
+    finally:
+        bar.close()
+    write_fe_compression(res, out)
+    r = res.record
     print(
-        f"compressed to {record['thickness_reached_mm']:.3f} mm "
-        f"(volume change {record['max_abs_relative_volume_change']:.2e}); wrote {args.out}"
+        f"compressed to {r['thickness_reached_mm']:.2f} mm with {r['plate_force_N']:.1f} N "
+        f"(mean contact pressure {r['mean_contact_pressure_kpa']:.2f} kPa, volume change "
+        f"{r['mesh_volume_change']:.2e}, min J {r['min_J']:.3f}, {r['mesh']['n_tets']} tets, "
+        f"{r['wall_time_s']:.0f} s); wrote {args.out}"
     )
+    return 0
+
+
+def cmd_compare(args) -> int:
+    from phantomgen._io import atomic_write_json
+    from phantomgen.compare import compare_models, comparison_figure
+    from phantomgen.compress_fe import write_fe_compression
+    from phantomgen.phantom import read_phantom, write_phantom
+
+    if (args.thickness is None) == (args.force is None):
+        raise SystemExit("phantomgen compare: give exactly one of --thickness MM or --force N")
+    phantom = read_phantom(args.phantom)
+    out = Path(args.out)
+    report, bar = _fe_progress()
+    try:
+        table, simple, fe, images = compare_models(
+            phantom, _fe_options(args, args.thickness, args.force), progress=report
+        )
+    finally:
+        bar.close()
+    write_phantom(simple[0], out / "simple")
+    atomic_write_json(out / "simple" / "compression.json", simple[1])
+    write_fe_compression(fe, out / "fe")
+    comparison_figure(phantom, simple, fe, images, out / "comparison.png")
+    atomic_write_json(out / "comparison.json", table)
+    s, f = table["simple"], table["fe"]
+    rows = [
+        ("projected area (mm²)", s["projected_area_mm2"], f["projected_area_mm2"]),
+        (
+            "paddle contact area (mm²)",
+            s["contact_area_mm2"]["paddle"],
+            f["contact_area_mm2"]["paddle"],
+        ),
+        ("nipple extent x (mm)", s["nipple_extent_mm"], f["nipple_extent_mm"]),
+        ("transverse extent (mm)", s["transverse_extent_mm"], f["transverse_extent_mm"]),
+    ]
+    print(f"{'':28s}{'simple':>12s}{'FE':>12s}")
+    for name, a, b in rows:
+        print(f"{name:28s}{a:12.1f}{b:12.1f}")
+    for r in table["surfaces"]:
+        print(
+            f"{r['surface']:>10s}: Hausdorff {r['hausdorff_mm']:.2f} mm, mean vertex distance "
+            f"{r['vertex_distance_mean_mm']:.2f} mm"
+        )
+    print(f"FE plate force {table['fe_force_N']:.1f} N; wrote {out}")
     return 0
 
 
@@ -270,6 +380,24 @@ def cmd_validate(args) -> int:
     return 0
 
 
+def _compression_options(p) -> None:
+    p.add_argument("--view", choices=["cc", "mlo"], default="cc")
+    p.add_argument("--mlo-angle", type=float, default=45.0, help="MLO paddle angle, degrees")
+    g = p.add_argument_group("FE model")
+    g.add_argument("--chest-wall", choices=["sliding", "fixed"], default="sliding")
+    g.add_argument("--gravity", action="store_true", help="prone-to-upright gravity pre-load")
+    g.add_argument("--mesher", choices=["tetgen", "ftetwild"], default="tetgen")
+    g.add_argument("--target-tets", type=int, default=20000, help="approximate tet count")
+    g.add_argument(
+        "--material-source",
+        choices=["surfaces", "labels"],
+        default="surfaces",
+        help="tissue fractions per tet from the surfaces or the label volume",
+    )
+    g.add_argument("--materials", default=None, help="mechanics TOML (see docs/compression.md)")
+    g.add_argument("--steps", type=int, default=10, help="initial FE load steps")
+
+
 def build_parser() -> argparse.ArgumentParser:
     from phantomgen.version import __version__
 
@@ -292,12 +420,20 @@ def build_parser() -> argparse.ArgumentParser:
 
     c = sub.add_parser("compress", help="compress a phantom between paddles")
     c.add_argument("phantom", help="phantom folder")
-    c.add_argument("--model", choices=["simple"], default="simple")
-    c.add_argument("--thickness", type=float, required=True, help="compressed thickness, mm")
-    c.add_argument("--view", choices=["cc", "mlo"], default="cc")
-    c.add_argument("--mlo-angle", type=float, default=45.0, help="MLO paddle angle, degrees")
+    c.add_argument("--model", choices=["fe", "simple"], default="simple")
+    c.add_argument("--thickness", type=float, default=None, help="compressed thickness, mm")
+    c.add_argument("--force", type=float, default=None, help="plate force, N (--model fe)")
+    _compression_options(c)
     c.add_argument("--out", required=True, help="output phantom folder")
     c.set_defaults(func=cmd_compress)
+
+    q = sub.add_parser("compare", help="compress with the simple and the FE model and compare")
+    q.add_argument("phantom", help="phantom folder")
+    q.add_argument("--thickness", type=float, default=None, help="compressed thickness, mm")
+    q.add_argument("--force", type=float, default=None, help="FE plate force, N")
+    _compression_options(q)
+    q.add_argument("--out", required=True, help="output folder (simple/, fe/, comparison.*)")
+    q.set_defaults(func=cmd_compare)
 
     j = sub.add_parser("project", help="path lengths through a closed mesh for one view")
     j.add_argument("--mesh", required=True, help="closed triangle mesh (PLY, STL, OBJ, OFF)")

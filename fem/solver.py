@@ -799,7 +799,9 @@ def solve(
                     cautious = True  # a released node came back: the set cycles
                 rl |= b & ~a
             if it >= 8 and min(residuals[-4:]) > 0.5 * max(residuals[-8:-4]):
-                raise _StepFailed("Newton stagnates")
+                err = _StepFailed("Newton stagnates")
+                err.residuals = residuals
+                raise err
             if changed:
                 energies[-1] = max(energies[-1], 1.0)  # force another iteration
         err = _StepFailed(f"no convergence in {max_iter} iterations")
