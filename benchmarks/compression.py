@@ -29,10 +29,14 @@ import subprocess
 import sys
 import time
 
-import numpy as np
+# this folder holds benchmarks/fem.py, which would shadow the fem package
+_HERE = __import__("pathlib").Path(__file__).resolve().parent
+sys.path[:] = [p for p in sys.path if __import__("pathlib").Path(p or ".").resolve() != _HERE]
 
-from phantomgen._io import atomic_write_json
-from phantomgen.version import __version__
+import numpy as np  # noqa: E402
+
+from phantomgen._io import atomic_write_json  # noqa: E402
+from phantomgen.version import __version__  # noqa: E402
 
 VICTRE = [(0.05, 60.0), (0.15, 55.0), (0.34, 45.0), (0.60, 35.0)]  # (gland fraction, mm)
 

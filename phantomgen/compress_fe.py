@@ -611,6 +611,10 @@ def compress_fe(
                 f"{rep['intersecting_faces_left']} faces after {rep['rounds']} smoothing rounds; "
                 "use a finer tet mesh (--target-tets) so the displacement varies less per tet"
             )
+    # the smoothing moves a few vertices a little: a last monotone squeeze keeps them all
+    # between the plates (it moves nothing when nothing pokes out)
+    final, _ = squeeze_to_plates(np.concatenate(untangled), planes_final, target_t)
+    untangled = np.split(final, splits)
     surfaces = tuple(s.with_vertices(v) for s, v in zip(phantom.surfaces, untangled, strict=True))
     times["untangle_s"] = time.perf_counter() - t0
 

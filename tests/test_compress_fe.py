@@ -202,3 +202,30 @@ def test_untangle_removes_a_fold():
     np.testing.assert_array_equal(fixed[far], moved[far])  # only the fold's neighbourhood moves
     same, rep = untangle(ref * 1.1, m.faces, ref)
     np.testing.assert_array_equal(same, ref * 1.1) and rep["rounds"] == 0
+
+
+def test_cli_compress_fe_and_compare(breast, tmp_path):
+    from cli import main
+    from phantomgen.phantom import write_phantom
+
+    ph = breast
+    h = float(np.ptp(ph.outer.vertices[:, 2]))
+    write_phantom(ph, tmp_path / "ph")
+    out = tmp_path / "fe"
+    args = ["compress", str(tmp_path / "ph"), "--model", "fe", "--thickness", f"{0.6 * h}"]
+    assert main(args + ["--target-tets", "12000", "--out", str(out)]) == 0
+    rec = json.loads((out / "compression.json").read_text())
+    assert rec["model"] == "fe" and abs(rec["thickness_reached_mm"] - 0.6 * h) <= 0.1
+    assert read_phantom(out).outer.vertices.shape == ph.outer.vertices.shape
+    # a thickness the breast cannot reach is a clean error (exit 2), not a traceback
+    bad = ["compress", str(tmp_path / "ph"), "--model", "fe", "--thickness", f"{h + 1}"]
+    assert main(bad + ["--out", str(tmp_path / "x")]) == 2
+    cmp_out = tmp_path / "cmp"
+    cmp = ["compare", str(tmp_path / "ph"), "--thickness", f"{0.6 * h}", "--target-tets", "12000"]
+    assert main(cmp + ["--out", str(cmp_out)]) == 0
+    table = json.loads((cmp_out / "comparison.json").read_text())
+    assert table["fe"]["contact_area_mm2"]["paddle"] > table["simple"]["contact_area_mm2"]["paddle"]
+    assert [r["surface"] for r in table["surfaces"]] == [s.name for s in ph.surfaces]
+    assert table["imaging"]["fe"]["breast_area_detector_mm2"] > 0
+    assert (cmp_out / "comparison.png").read_bytes()[:4] == b"\x89PNG"
+    assert (cmp_out / "simple" / "compression.json").is_file()
