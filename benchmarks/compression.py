@@ -136,16 +136,27 @@ def _one(ph, options) -> dict:
     return out
 
 
-def grid(subjects) -> dict:
+def grid(subjects, source: str = "synth") -> dict:
     from phantomgen.compress_fe import FEOptions
     from phantomgen.synth import SubjectParams, synthesize_phantom
+    from templates import MorphRequest, morph
 
     rows = []
     axis_mlo = np.array([0.0, np.sqrt(0.5), np.sqrt(0.5)])
     for vol, gf in subjects:
         g_class, t_victre = min(VICTRE, key=lambda c: abs(c[0] - gf))
-        p = SubjectParams.draw(1, volume_ml=vol, glandular_fraction=gf)
-        ph = synthesize_phantom(p, voxel_mm=1.0, seed=1)
+        try:
+            if source == "morph":
+                ph = morph(MorphRequest(vol, gf, seed=1))
+            else:
+                p = SubjectParams.draw(1, volume_ml=vol, glandular_fraction=gf)
+                ph = synthesize_phantom(p, voxel_mm=1.0, seed=1)
+        except ValueError as exc:  # the subject itself could not be built
+            rows.append(
+                {"volume_ml": vol, "glandular_fraction": gf, "error": f"synth: {exc}"[:400]}
+            )
+            print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
+            continue
         h_cc = float(np.ptp(ph.outer.vertices[:, 2]))
         h_mlo = float(np.ptp(ph.outer.vertices @ axis_mlo))
         cases = [("cc", 0.5 * h_cc, "50 %"), ("mlo", 0.5 * h_mlo, "50 %")]
@@ -223,6 +234,12 @@ def main(argv=None) -> int:
         default="200:0.35,700:0.20,2000:0.08",
         help="volume_mL:glandular_fraction pairs of the grid (denser breasts are smaller)",
     )
+    ap.add_argument(
+        "--source",
+        choices=["synth", "morph"],
+        default="synth",
+        help="grid subjects: phantomgen.synth at 1 mm, or morphs of the shipped templates",
+    )
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     if args.child:
@@ -231,7 +248,8 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     if args.grid:
         pairs = [tuple(float(x) for x in p.split(":")) for p in args.subjects.split(",")]
-        result = grid(pairs)
+        result = grid(pairs, args.source)
+        result["source"] = args.source
     elif args.compare:
         result = compare()
     else:
