@@ -131,6 +131,34 @@ def simple_compression_map(
     return matrix, offset, info
 
 
+def volume_changes(before, after) -> list[dict]:
+    """Enclosed volume of each surface before and after a compression, and the relative change.
+
+    Parameters
+    ----------
+    before, after : sequences of Surface
+        The same surfaces (same order) before and after.
+
+    Returns
+    -------
+    list of dict
+        ``surface``, ``volume_before_mm3``, ``volume_after_mm3``, ``relative_change``.
+    """
+    rows = []
+    for b, a in zip(before, after, strict=True):
+        v0 = mesh_volume(b.vertices, b.faces)
+        v1 = mesh_volume(a.vertices, a.faces)
+        rows.append(
+            {
+                "surface": b.name,
+                "volume_before_mm3": v0,
+                "volume_after_mm3": v1,
+                "relative_change": (v1 - v0) / v0 if v0 else 0.0,
+            }
+        )
+    return rows
+
+
 def compress_simple(
     phantom: SurfacePhantom,
     thickness_mm: float,
@@ -164,18 +192,7 @@ def compress_simple(
     moved = tuple(s.with_vertices(s.vertices @ matrix.T + offset) for s in phantom.surfaces)
     a = np.asarray(frame.axis)
     za = moved[0].vertices @ a
-    volumes = []
-    for before, after in zip(phantom.surfaces, moved, strict=True):
-        v0 = mesh_volume(before.vertices, before.faces)
-        v1 = mesh_volume(after.vertices, after.faces)
-        volumes.append(
-            {
-                "surface": before.name,
-                "volume_before_mm3": v0,
-                "volume_after_mm3": v1,
-                "relative_change": (v1 - v0) / v0 if v0 else 0.0,
-            }
-        )
+    volumes = volume_changes(phantom.surfaces, moved)
     record = {
         "model": "simple",
         "reference": "Li et al., Med Phys 36(7) 2009, 'Simulated compression'; docs/compression.md",

@@ -24,8 +24,8 @@ import numpy as np
 import fem
 
 from .carry import carry_points
-from .compress import CompressionError, paddle_frame
-from .phantom import SurfacePhantom, mesh_volume
+from .compress import CompressionError, paddle_frame, volume_changes
+from .phantom import SurfacePhantom
 from .tetmesh import TetMeshError, TetResult, tetrahedralize
 from .tissue_mechanics import (
     BASE_TISSUES,
@@ -737,18 +737,7 @@ def _record(
     area = [float(a) for a in res.contact_area_mm2]
     press = np.asarray(res.contact_pressure_kpa)
     za_fine = surfaces[0].vertices @ axis
-    volumes = []
-    for before, after in zip(phantom.surfaces, surfaces, strict=True):
-        v0 = mesh_volume(before.vertices, before.faces)
-        v1 = mesh_volume(after.vertices, after.faces)
-        volumes.append(
-            {
-                "surface": before.name,
-                "volume_before_mm3": v0,
-                "volume_after_mm3": v1,
-                "relative_change": (v1 - v0) / v0 if v0 else 0.0,
-            }
-        )
+    volumes = volume_changes(phantom.surfaces, surfaces)
     dominant = np.argmax(base, axis=1)
     newton = [
         {
