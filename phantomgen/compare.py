@@ -231,9 +231,7 @@ def comparison_figure(uncompressed, simple, fe, images, path) -> None:
     simple_ph, fe_ph = simple[0], fe.phantom
     fig, ax = plt.subplots(2, 3, figsize=(13, 7.5), dpi=110)
     y_mid = float(np.median(uncompressed.outer.vertices[:, 1]))
-    for k, (ph, colour, label) in enumerate(
-        ((simple_ph, "tab:blue", "simple"), (fe_ph, "tab:red", "FE"))
-    ):
+    for ph, colour, label in ((simple_ph, "tab:blue", "simple"), (fe_ph, "tab:red", "FE")):
         for s, lw in ((ph.surfaces[0], 1.2), (ph.surfaces[min(2, len(ph.surfaces) - 1)], 0.7)):
             m = trimesh.Trimesh(s.vertices, s.faces, process=False)
             seg = trimesh.intersections.mesh_plane(m, [0, 1, 0], [0, y_mid, 0])
@@ -248,7 +246,6 @@ def comparison_figure(uncompressed, simple, fe, images, path) -> None:
             z_mid = float(np.median(ph.surfaces[0].vertices[:, 2]))
             seg = trimesh.intersections.mesh_plane(m, [0, 0, 1], [0, 0, z_mid])
             ax[0, 1].add_collection(LineCollection(seg[:, :, [0, 1]], colors=colour, lw=lw))
-        del k
     for a, t in ((ax[0, 0], "sagittal section y = mid (x–z)"), (ax[0, 1], "mid-plane (x–y)")):
         a.autoscale()
         a.set_aspect("equal")
