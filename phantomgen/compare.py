@@ -1,8 +1,9 @@
 """Comparison of compression models: the seed's simple model against the FE model.
 
-Both models move the same surfaces (same vertices, same faces), so every vertex has a partner
-in the other model: the displacement difference is the distance between partners, and
-Hausdorff distances are computed between the two point sets.  The geometric measures are the
+Both models move the same surfaces, so every original vertex has a partner in the other model
+(the FE model refines its carried surfaces where the field bends, appending vertices after the
+original ones): the displacement difference is the distance between partners, and Hausdorff
+distances are computed between the two point sets.  The geometric measures are the
 ones a mammogram reader sees: the breast's footprint on the paddle (projected area), how much
 of it touches the paddle (contact area), how far it spreads (nipple and transverse extents),
 and where the glandular tissue ends up (centroid, path-length images along the beam).
@@ -87,7 +88,8 @@ def surface_differences(a: SurfacePhantom, b: SurfacePhantom) -> list[dict]:
     """Per surface: partner-vertex distances and Hausdorff distance between two models."""
     rows = []
     for sa, sb in zip(a.surfaces, b.surfaces, strict=True):
-        d = np.linalg.norm(sa.vertices - sb.vertices, axis=1)
+        n = min(len(sa.vertices), len(sb.vertices))  # the partners: the original vertices
+        d = np.linalg.norm(sa.vertices[:n] - sb.vertices[:n], axis=1)
         h, mean_cp = hausdorff_mm(sa.vertices, sb.vertices)
         rows.append(
             {
@@ -252,7 +254,8 @@ def comparison_figure(uncompressed, simple, fe, images, path) -> None:
         a.set_title(t, fontsize=9)
         a.set_xlabel("x (mm)")
     ax[0, 0].legend(frameon=False, fontsize=8)
-    v_s, v_f = simple_ph.outer.vertices, fe_ph.outer.vertices
+    n = len(simple_ph.outer.vertices)  # partners: the FE surface's first n vertices
+    v_s, v_f = simple_ph.outer.vertices, fe_ph.outer.vertices[:n]
     d = np.linalg.norm(v_f - v_s, axis=1)
     top = v_f[:, 2] > np.median(v_f[:, 2])
     sc = ax[0, 2].scatter(v_f[top, 0], v_f[top, 1], c=d[top], s=0.3, cmap="viridis")

@@ -7,8 +7,10 @@ breast's mid-plane (the same frame as the simple model, so the two models are co
 same geometry).  The chest wall (x = 0) either *slides* — held along x, free in its plane, the
 default: a breast-CT chest-wall face is taller than any compressed thickness, and a clamped face
 would put held nodes inside the plates — or is *fixed* (clamped; only possible when the face fits
-between the plates).  The displacement is carried onto every fine surface by barycentric
-interpolation in the undeformed tets (:mod:`phantomgen.carry`).
+between the plates).  The displacement is carried onto every fine surface: sampled by barycentric
+interpolation in the undeformed tets (:mod:`phantomgen.carry`) on a 1 mm grid and applied as a
+cubic B-spline, so that nested surfaces 0.04 mm apart do not cross at the kinks of the
+piecewise-linear field (:func:`carry_surfaces`).
 
 This is the only module of ``phantomgen`` that imports ``fem``.
 """
@@ -20,12 +22,14 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 import fem
 
 from .carry import carry_points
 from .compress import CompressionError, paddle_frame, volume_changes
-from .phantom import SurfacePhantom
+from .phantom import Surface, SurfacePhantom
+from .refine import refine_to_map
 from .tetmesh import TetMeshError, TetResult, tetrahedralize
 from .tissue_mechanics import (
     BASE_TISSUES,
@@ -43,6 +47,12 @@ G_MS2 = 9.81
 # Smallest compressed/uncompressed ratio accepted: beyond 4:1 the lateral stretch exceeds 2
 # and linear tets of breast size invert long before the plates meet.
 MIN_RATIO = 0.25
+# B-spline knot spacing of the carried displacement (mm): the kinks of the piecewise-linear FE
+# field are smoothed over ~±2 mm, well below the tet size (~4–6 mm) and the plate contact scale.
+CARRY_GRID_MM = 1.0
+# Largest gap (mm) between a carried flat triangle and the field's image of it: well under the
+# 0.04 mm between a nested surface and the parent it shares a boundary with.
+CARRY_TOL_MM = 0.01
 # Clinical reference values printed beside the results (DESIGN.md "Reference numbers").
 CLINICAL = {
     "mean_force_N": 100.0,
@@ -95,6 +105,9 @@ class FEOptions:
         Linear solver of ``fem`` ("auto" picks PARDISO when installed).
     force_tol : float
         Relative tolerance on the plate force in force mode.
+    carry_grid_mm : float
+        Knot spacing of the smoothed displacement that carries the fine surfaces, mm
+        (:func:`carry_surfaces`).
     """
 
     thickness_mm: float | None = None
@@ -113,6 +126,7 @@ class FEOptions:
     tol: float = 1e-8
     linear: str = "auto"
     force_tol: float = 0.01
+    carry_grid_mm: float = CARRY_GRID_MM
 
     def __post_init__(self):
         if (self.thickness_mm is None) == (self.force_n is None):
@@ -124,6 +138,10 @@ class FEOptions:
         if self.chest_wall not in ("sliding", "fixed"):
             raise CompressionError(
                 f"chest_wall must be 'sliding' or 'fixed', got {self.chest_wall!r}"
+            )
+        if not (np.isfinite(self.carry_grid_mm) and 0.1 <= self.carry_grid_mm <= 5.0):
+            raise CompressionError(
+                f"carry_grid_mm must be between 0.1 and 5 mm, got {self.carry_grid_mm!r}"
             )
         if self.material_source not in ("surfaces", "labels"):
             raise CompressionError(
@@ -384,105 +402,302 @@ def boundary_faces(tets: np.ndarray) -> np.ndarray:
     return f[np.sort(idx[cnt == 1])]
 
 
-def carry_surfaces(nodes, tets, u, points, location=None):
-    """Move points with the FE displacement; continuous outside the mesh.
+def nodal_gradients(nodes: np.ndarray, tets: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """(n, 3, 3) displacement gradient ∂u_i/∂X_j per node: the volume-weighted mean of its tets'.
 
-    Inside the undeformed mesh a point moves by the barycentric interpolation of ``u`` in its
-    tet.  Outside (the fine outer surface pokes out of the coarsened mesh by a fraction of a
-    millimetre) it moves by ``u`` at its closest point on the mesh boundary: unlike the affine
-    map of the nearest tet, that is continuous where the nearest tet changes, so neighbouring
-    points do not separate and fold.
+    Continuous across tets where the piecewise-constant tet gradient jumps, and exact for an
+    affine field (every tet has the same gradient).
+    """
+    X = nodes[tets]
+    dm = (X[:, 1:] - X[:, :1]).transpose(0, 2, 1)
+    du = (u[tets][:, 1:] - u[tets][:, :1]).transpose(0, 2, 1)
+    grad = du @ np.linalg.inv(dm)
+    vol = np.abs(np.linalg.det(dm)) / 6.0
+    acc = np.zeros((len(nodes), 9))
+    wsum = np.zeros(len(nodes))
+    for k in range(4):  # the four corners of every tet at once
+        np.add.at(acc, tets[:, k], vol[:, None] * grad.reshape(-1, 9))
+        np.add.at(wsum, tets[:, k], vol)
+    return (acc / np.maximum(wsum, np.finfo(float).tiny)[:, None]).reshape(-1, 3, 3)
+
+
+def extend_displacement(nodes, tets, u, points, location=None):
+    """The FE displacement at points inside the mesh, continued smoothly outside it.
+
+    Inside the undeformed mesh: barycentric interpolation of ``u`` in the containing tet (the
+    FE field itself).  Outside: first order from the closest point p on the mesh boundary,
+    ``u(p) + G(p) (x − p)``, with G the nodal-mean gradient (:func:`nodal_gradients`)
+    interpolated on the boundary face.  Both p and G(p) vary continuously, so the extension
+    does not tear where the nearest tet changes (the affine map of the nearest tet does), and
+    an affine field is reproduced exactly inside and out.
 
     Returns
     -------
-    moved : (p, 3) float64 mm
+    u_points : (p, 3) float64 mm
     location : phantomgen.carry.PointLocation
     """
     import trimesh
 
     moved, loc = carry_points(nodes, tets, u, points, location=location)
+    disp = moved - points
     out = np.flatnonzero(~np.asarray(loc.inside))
     if out.size:
         faces = boundary_faces(tets)
         surf = trimesh.Trimesh(nodes, faces, process=False)
         closest, _, tri = trimesh.proximity.closest_point(surf, points[out])
         bary = trimesh.triangles.points_to_barycentric(nodes[faces[tri]], closest)
-        moved[out] = points[out] + np.einsum("pk,pkd->pd", bary, u[faces[tri]])
-    return moved, loc
+        grad = nodal_gradients(nodes, tets, u)
+        g = np.einsum("pk,pkij->pij", bary, grad[faces[tri]])
+        disp[out] = np.einsum("pk,pkd->pd", bary, u[faces[tri]]) + np.einsum(
+            "pij,pj->pi", g, points[out] - closest
+        )
+    return disp, loc
 
 
-def _vertex_adjacency(faces: np.ndarray, n: int):
-    """(n, n) CSR 0/1 matrix of the mesh's edges."""
-    from scipy.sparse import csr_matrix
+@dataclass(frozen=True)
+class SmoothDisplacement:
+    """A cubic B-spline displacement field on a regular grid (callable: points → (p, 3) mm).
 
-    f = np.asarray(faces, np.int64)
-    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
-    rows, cols = np.concatenate([e[:, 0], e[:, 1]]), np.concatenate([e[:, 1], e[:, 0]])
-    a = csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(n, n))
-    a.data[:] = 1.0
-    return a
+    Attributes
+    ----------
+    origin : (3,) float mm
+        Position of coefficient (0, 0, 0).
+    grid_mm : float
+        Knot spacing, mm.
+    coefficients : (nx, ny, nz, 3) float mm
+        B-spline coefficients: samples of the displacement at the knots near the points the
+        field was built for, 0 elsewhere.
+    filled : (nx, ny, nz) bool
+        Which coefficients are samples; a point whose spline uses another is refused.
+    """
+
+    origin: np.ndarray
+    grid_mm: float
+    coefficients: np.ndarray
+    filled: np.ndarray
+
+    def __call__(self, points: np.ndarray) -> np.ndarray:
+        from scipy import ndimage
+
+        coords = ((np.asarray(points, float) - self.origin) / self.grid_mm).T
+        missing = ndimage.map_coordinates(
+            (~self.filled).astype(float), coords, order=3, prefilter=False
+        )
+        if (missing > 1e-12).any():
+            raise ValueError(
+                f"{int((missing > 1e-12).sum())} points lie outside the band the displacement "
+                "field was sampled on; build it for points that include them"
+            )
+        return np.stack(
+            [
+                ndimage.map_coordinates(self.coefficients[..., k], coords, order=3, prefilter=False)
+                for k in range(3)  # the three displacement components
+            ],
+            axis=1,
+        )
 
 
-def untangle(vertices, faces, reference, others=(), max_rounds: int = 12):
-    """Remove self-intersections (and crossings of ``others``) by smoothing the displacement.
+def triangle_samples(vertices: np.ndarray, faces: np.ndarray, spacing_mm: float) -> np.ndarray:
+    """(s, 3) points on every triangle no farther than ``spacing_mm`` apart (a barycentric
+    lattice of order ⌈longest edge / spacing⌉ per triangle; vertices included)."""
+    v = np.asarray(vertices, float)
+    tri = v[np.asarray(faces, np.int64)]
+    longest = np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2).max(axis=1)
+    order = np.maximum(np.ceil(longest / spacing_mm).astype(np.int64), 1)
+    out = [v]
+    for k in np.unique(order[order > 1]):  # one lattice per distinct order (a handful)
+        i, j = np.meshgrid(np.arange(k + 1), np.arange(k + 1), indexing="ij")
+        keep = i + j <= k
+        bary = np.stack([i[keep], j[keep], k - i[keep] - j[keep]], axis=1) / k
+        out.append(np.einsum("sk,tkd->tsd", bary, tri[order == k]).reshape(-1, 3))
+    return np.concatenate(out)
 
-    The carried surface is the flat-triangle interpolation of its moved vertices; where the
-    piecewise-affine FE field kinks between tets, two sheets closer than a few tenths of a mm
-    can cross.  Around every intersecting face (a 2-ring), the displacement
-    ``vertices − reference`` is replaced by its neighbour average, a few Jacobi sweeps per
-    round, until no pair intersects.
+
+def smooth_displacement(nodes, tets, u, points, grid_mm: float = CARRY_GRID_MM, cover=None):
+    """The FE displacement as a C² field around the given points.
+
+    The FE field is piecewise linear: its gradient jumps across every tet face.  A fine
+    triangle spanning such a kink is straightened when only its vertices move, by about
+    (gradient jump) × (edge) / 4 — a few hundredths of a millimetre, as much as the
+    0.04 mm by which the surface builder separates a nested surface from the parent it
+    shares a boundary with, so those sheets crossed.  Here the displacement is sampled
+    (:func:`extend_displacement`) on a regular grid of ``grid_mm`` spacing around the points
+    and used as the coefficients of a cubic B-spline (no prefilter): a C² field that spreads
+    each kink over about ±2 cells and reproduces an affine displacement exactly.
 
     Parameters
     ----------
-    vertices, reference : (n, 3) float mm
-        Moved and undeformed positions of the same vertices.
-    faces : (m, 3) int
-    others : sequence of (vertices, faces)
-        Surfaces this one must not cross (its parent, its children).
-    max_rounds : int
+    nodes : (n, 3) float mm
+    tets : (m, 4) int
+    u : (n, 3) float mm
+        Nodal displacement.
+    points : (p, 3) float mm
+        Undeformed points the field is for (all surfaces stacked); it also holds at points
+        between them (edge midpoints), and refuses points outside its band.
+    grid_mm : float
+        B-spline knot spacing, mm.
+    cover : (q, 3) float mm, optional
+        More points where the field must hold (e.g. :func:`triangle_samples` of the surfaces,
+        so that it holds on every triangle, not only at the vertices).
 
     Returns
     -------
-    vertices : (n, 3) float mm
-    report : dict
-        Rounds, vertices smoothed, largest change (mm), pairs left (0 on success).
+    field : SmoothDisplacement
+    info : dict
+        Grid samples, points outside the mesh and their largest distance to it (mm), and the
+        largest and RMS difference between the smoothed and the FE displacement at the
+        points (mm).
     """
+    from scipy import ndimage
+
+    points = np.asarray(points, float)
+    seeds = points if cover is None else np.concatenate([points, np.asarray(cover, float)])
+    lo = seeds.min(axis=0) - 4 * grid_mm
+    cell = np.floor((seeds - lo) / grid_mm).astype(np.int64)
+    shape = tuple(cell.max(axis=0) + 5)
+    # the cubic spline at a point uses coefficients cell−1 … cell+2 along each axis; a point
+    # within one cell of a seed (any point of a triangle, with ``cover``) may sit in the next
+    # cell: three layers around the seeds' cells
+    filled = np.zeros(shape, bool)
+    filled[cell[:, 0], cell[:, 1], cell[:, 2]] = True
+    filled = ndimage.binary_dilation(filled, np.ones((3, 3, 3), bool), iterations=3)
+    knots = np.argwhere(filled)
+    samples, _ = extend_displacement(nodes, tets, u, lo + knots * grid_mm)
+    coef = np.zeros(shape + (3,))
+    coef[tuple(knots.T)] = samples
+    field = SmoothDisplacement(lo, float(grid_mm), coef, filled)
+    fe_disp, loc = extend_displacement(nodes, tets, u, points)
+    dev = np.linalg.norm(field(points) - fe_disp, axis=1) if len(points) else np.zeros(1)
+    info = {
+        "points": int(len(points)),
+        "grid_mm": float(grid_mm),
+        "grid_samples": int(len(knots)),
+        "outside_mesh": int(loc.n_outside),
+        "max_outside_distance_mm": float(loc.distance_mm.max()) if len(points) else 0.0,
+        "smoothing_max_mm": float(dev.max()),
+        "smoothing_rms_mm": float(np.sqrt(np.mean(dev**2))),
+    }
+    return field, info
+
+
+def carry_surfaces(nodes, tets, u, points, grid_mm: float = CARRY_GRID_MM):
+    """Move points by the smoothed FE displacement (:func:`smooth_displacement`).
+
+    Returns
+    -------
+    moved : (p, 3) float64 mm
+    info : dict
+        As :func:`smooth_displacement`.
+    """
+    field, info = smooth_displacement(nodes, tets, u, points, grid_mm)
+    return np.asarray(points, float) + field(points), info
+
+
+def _smoothstep(s: np.ndarray) -> np.ndarray:
+    s = np.clip(s, 0.0, 1.0)
+    return s * s * (3.0 - 2.0 * s)
+
+
+def _crossing_points(vertices, faces, references, parents) -> np.ndarray:
+    """(k, 3) reference centroids of the faces that cross their own surface or its parent."""
     from .meshcheck import self_intersecting_pairs, surfaces_intersect
 
-    v = np.array(vertices, float)
-    ref = np.asarray(reference, float)
-    adj = _vertex_adjacency(faces, len(v))
-    deg = np.asarray(adj.sum(axis=1)).ravel()
-    touched = np.zeros(len(v), bool)
-    rounds = 0
+    out = []
+    for i, (v, f, ref) in enumerate(zip(vertices, faces, references, strict=True)):
+        bad = [self_intersecting_pairs(v, f).ravel()]
+        p = parents[i]
+        if p is not None:
+            cross = surfaces_intersect(v, f, vertices[p], faces[p])
+            bad.append(cross[:, 0])
+            out.append(references[p][faces[p][np.unique(cross[:, 1])]].mean(axis=1))
+        out.append(ref[f[np.unique(np.concatenate(bad))]].mean(axis=1))
+    return np.concatenate(out)
 
-    def bad_faces():
-        pairs = self_intersecting_pairs(v, faces)
-        bad = [pairs.ravel()]
-        for ov, of in others:
-            bad.append(surfaces_intersect(v, faces, ov, of)[:, 0])
-        return np.unique(np.concatenate(bad))
 
-    bad = bad_faces()
+def untangle(
+    vertices,
+    faces,
+    references,
+    parents,
+    core_mm: float = 1.0,
+    taper_mm: float = 3.0,
+    max_rounds: int = 6,
+    constrain=None,
+):
+    """Make carried surfaces that cross themselves or their parent valid again.
+
+    Two sheets a few thousandths of a millimetre apart (a near-pinch of a marching-cubes
+    surface, a child hugging its parent) can cross after carrying although the smoothed field
+    keeps them apart: only the vertices follow it exactly.  An *affine* map cannot make
+    disjoint surfaces cross, so around every cluster of crossing faces the carried positions
+    of every surface are replaced by the least-squares affine map of that neighbourhood
+    (reference → carried): fully within ``core_mm`` of a crossing (reference frame), blended
+    back with a smoothstep to the carried positions at ``taper_mm``.  Rounds repeat with the
+    radii grown 1.5× where crossings are left.
+
+    Parameters
+    ----------
+    vertices, references : sequence of (n_i, 3) float mm
+        Carried and undeformed vertices of each surface.
+    faces : sequence of (m_i, 3) int
+    parents : sequence of int or None
+        Index of each surface's parent in the same sequences.
+    core_mm, taper_mm : float
+        Radii of the affine core and of the blend.
+    max_rounds : int
+    constrain : callable, optional
+        ``constrain((p, 3) all vertices) -> (p, 3)``, applied after each round's patches and
+        before the check (the squeeze back between the plates).
+
+    Returns
+    -------
+    vertices : list of (n_i, 3) float64 mm
+    report : dict
+        Rounds, clusters patched, vertices moved, largest change (mm), crossing faces left
+        (0 on success).
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    v = [np.array(x, float) for x in vertices]
+    refs = [np.asarray(r, float) for r in references]
+    sizes = np.cumsum([0] + [len(r) for r in refs])
+    ref_all = np.concatenate(refs)
+    rounds, clusters = 0, 0
+    bad = _crossing_points(v, faces, refs, parents)
     while len(bad) and rounds < max_rounds:
+        grow = 1.5**rounds
+        core, taper = core_mm * grow, taper_mm * grow
         rounds += 1
-        sel = np.zeros(len(v), bool)
-        sel[faces[bad].ravel()] = True
-        for _ in range(1 + rounds // 3):  # grow the region as rounds go by
-            sel |= (adj @ sel.astype(float)) > 0
-        touched |= sel
-        d = v - ref
-        for _ in range(5):
-            avg = (adj @ d) / deg[:, None]
-            d[sel] = avg[sel]
-        v = ref + d
-        bad = bad_faces()
-    change = np.linalg.norm(v - np.asarray(vertices), axis=1)
+        pairs = cKDTree(bad).query_pairs(2.0 * core, output_type="ndarray")
+        graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), (len(bad),) * 2)
+        n_lab, label = connected_components(graph, directed=False)
+        dist, nearest = cKDTree(bad).query(ref_all, distance_upper_bound=taper)
+        near = np.flatnonzero(np.isfinite(dist))
+        v_all = np.concatenate(v)
+        group = label[nearest[near]]
+        order = np.argsort(group, kind="stable")
+        starts = np.searchsorted(group[order], np.arange(n_lab + 1))
+        for c in range(n_lab):  # one affine fit per cluster (a handful)
+            idx = near[order[starts[c] : starts[c + 1]]]
+            if len(idx) < 4:
+                continue
+            x = np.c_[ref_all[idx], np.ones(len(idx))]
+            coef, *_ = np.linalg.lstsq(x, v_all[idx], rcond=None)
+            w = _smoothstep((taper - dist[idx]) / (taper - core))
+            v_all[idx] += w[:, None] * (x @ coef - v_all[idx])
+            clusters += 1
+        if constrain is not None:
+            v_all = constrain(v_all)
+        v = [v_all[sizes[i] : sizes[i + 1]] for i in range(len(refs))]
+        bad = _crossing_points(v, faces, refs, parents)
+    change = np.linalg.norm(np.concatenate(v) - np.concatenate(vertices), axis=1)
     return v, {
         "rounds": rounds,
-        "vertices_smoothed": int(touched.sum()),
+        "clusters_patched": clusters,
+        "vertices_moved": int((change > 0).sum()),
         "max_change_mm": float(change.max()) if len(change) else 0.0,
-        "intersecting_faces_left": int(len(bad)),
+        "crossing_faces_left": int(len(bad)),
     }
 
 
@@ -582,40 +797,56 @@ def compress_fe(
     report("carry", {})
     u = np.asarray(res.displacement)
     pts = np.concatenate([s.vertices for s in phantom.surfaces])
-    moved, loc = carry_surfaces(mesh.nodes, mesh.tets, u, pts)
+    cover = np.concatenate(
+        [triangle_samples(s.vertices, s.faces, options.carry_grid_mm) for s in phantom.surfaces]
+    )
+    field, carry_info = smooth_displacement(
+        mesh.nodes, mesh.tets, u, pts, options.carry_grid_mm, cover
+    )
+    # each surface is refined where the field bends over a triangle, so that its flat image
+    # stays within CARRY_TOL_MM of the field's: the first vertices are the original ones
+    refined = [
+        refine_to_map(s.vertices, s.faces, lambda p: p + field(p), CARRY_TOL_MM)
+        for s in phantom.surfaces
+    ]
+    carry_info["refined"] = {s.name: r[3] for s, r in zip(phantom.surfaces, refined, strict=True)}
+    references = [r[0] for r in refined]
+    faces = [r[1] for r in refined]
     mid = 0.5 * (za[0] + za[1])
     planes_final = [
         (axis * (mid - 0.5 * target_t), axis),
         (axis * (mid + 0.5 * target_t), -axis),
     ]
-    moved, squeeze = squeeze_to_plates(moved, planes_final, target_t)
-    splits = np.cumsum([len(s.vertices) for s in phantom.surfaces])[:-1]
+    moved, squeeze = squeeze_to_plates(
+        np.concatenate([r[2] for r in refined]), planes_final, target_t
+    )
+    splits = np.cumsum([len(r) for r in references])[:-1]
     moved_by_surface = np.split(moved, splits)
     times["carry_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     report("untangle", {})
-    untangled, repairs = [], {}
-    for i, s in enumerate(phantom.surfaces):
-        # surfaces in nesting order: each is checked against its already final parent
-        others = [
-            (untangled[j], phantom.surfaces[j].faces)
-            for j, q in enumerate(phantom.surfaces[:i])
-            if q.name == s.parent
-        ]
-        v, rep = untangle(moved_by_surface[i], s.faces, s.vertices, others)
-        untangled.append(v)
-        repairs[s.name] = rep
-        if rep["intersecting_faces_left"]:
-            raise CompressionError(
-                f"the carried surface {s.name!r} still intersects itself or its parent at "
-                f"{rep['intersecting_faces_left']} faces after {rep['rounds']} smoothing rounds; "
-                "use a finer tet mesh (--target-tets) so the displacement varies less per tet"
-            )
-    # the smoothing moves a few vertices a little: a last monotone squeeze keeps them all
+    names = [s.name for s in phantom.surfaces]
+    parents = [names.index(s.parent) if s.parent in names else None for s in phantom.surfaces]
+    # each round's patches move a few vertices a little: the monotone squeeze keeps them
     # between the plates (it moves nothing when nothing pokes out)
-    final, _ = squeeze_to_plates(np.concatenate(untangled), planes_final, target_t)
-    untangled = np.split(final, splits)
-    surfaces = tuple(s.with_vertices(v) for s, v in zip(phantom.surfaces, untangled, strict=True))
+    untangled, repairs = untangle(
+        moved_by_surface,
+        faces,
+        references,
+        parents,
+        constrain=lambda v: squeeze_to_plates(v, planes_final, target_t)[0],
+    )
+    if repairs["crossing_faces_left"]:
+        bad = repairs["crossing_faces_left"]
+        raise CompressionError(
+            f"{bad} faces of the carried surfaces still cross their own surface or its parent "
+            f"after {repairs['rounds']} rounds of local affine patches; use a finer tet mesh "
+            "(--target-tets) so the displacement varies less per tet"
+        )
+    surfaces = tuple(
+        Surface(s.name, v, f, s.material, s.parent)
+        for s, v, f in zip(phantom.surfaces, untangled, faces, strict=True)
+    )
     times["untangle_s"] = time.perf_counter() - t0
 
     record = _record(
@@ -635,8 +866,9 @@ def compress_fe(
         height_fine,
         za,
         chest,
-        loc,
+        carry_info,
         squeeze,
+        repairs,
         solves,
     )
     times["total_s"] = time.perf_counter() - t_all
@@ -722,8 +954,9 @@ def _record(
     height_fine,
     za,
     chest,
-    loc,
+    carry_info,
     squeeze,
+    repairs,
     solves,
 ) -> dict:
     u = np.asarray(res.displacement)
@@ -792,12 +1025,7 @@ def _record(
                 t: int((dominant == i).sum()) for i, t in enumerate(BASE_TISSUES)
             },
         },
-        "carry": {
-            "points": int(len(loc.tet)),
-            "outside_mesh": int((~loc.inside).sum()),
-            "max_outside_distance_mm": float(loc.distance_mm.max()) if len(loc.tet) else 0.0,
-            "squeezed_to_plates": squeeze,
-        },
+        "carry": {**carry_info, "squeezed_to_plates": squeeze, "untangled": repairs},
         "frame": {
             "axis": axis.tolist(),
             "nipple": nipple.tolist(),

@@ -109,11 +109,12 @@ def test_fe_differs_from_simple_model_as_physics_says(breast, cc_half):
         simple.outer.vertices, simple.outer.faces, pad["point_mm"], [0, 0, 1]
     )
     assert fe_area > 5 * simple_area
-    # the wall slides in its plane; only its rim, where the fine surface pokes out of the
-    # coarsened mesh, follows the neighbouring side faces
+    # the wall slides in its plane: the smoothed field leaves it by hundredths of a mm (its
+    # spline spreads the FE's u_x = 0 over ±2 mm); only its rim, where the fine surface pokes
+    # out of the coarsened mesh, follows the neighbouring side faces
     x0 = breast.outer.vertices[:, 0] < 1e-6
-    dx = np.abs(res.phantom.outer.vertices[x0, 0])
-    assert np.percentile(dx, 90) < 1e-9 and dx.max() < 2.5
+    dx = np.abs(res.phantom.outer.vertices[: len(x0)][x0, 0])  # the original vertices
+    assert np.percentile(dx, 50) < 0.01 and np.percentile(dx, 90) < 0.05 and dx.max() < 2.5
 
 
 def test_force_control_reaches_the_force(breast, cc_half):
@@ -186,9 +187,9 @@ def test_squeeze_keeps_order_and_brings_points_between_plates():
     np.testing.assert_array_equal(out[far], pts[far])
 
 
-def test_untangle_removes_a_fold():
+def test_untangle_removes_a_fold_with_a_local_affine_patch():
     from phantomgen.compress_fe import untangle
-    from phantomgen.meshcheck import self_intersecting_pairs
+    from phantomgen.meshcheck import self_intersecting_pairs, surfaces_intersect
 
     m = trimesh.creation.icosphere(subdivisions=3, radius=10.0)
     ref = np.array(m.vertices)
@@ -196,12 +197,33 @@ def test_untangle_removes_a_fold():
     moved = ref.copy()
     moved[k] = [0.0, 0.0, -11.0]  # the north pole pushed through the south: a fold
     assert len(self_intersecting_pairs(moved, m.faces))
-    fixed, rep = untangle(moved, m.faces, ref)
-    assert len(self_intersecting_pairs(fixed, m.faces)) == 0 and rep["intersecting_faces_left"] == 0
-    far = np.linalg.norm(ref - ref[k], axis=1) > 8.0
+    (fixed,), rep = untangle([moved], [m.faces], [ref], [None])
+    assert len(self_intersecting_pairs(fixed, m.faces)) == 0 and rep["crossing_faces_left"] == 0
+    assert rep["rounds"] == 1
+    # the crossing faces are within 1 mm of the poles; the blend reaches 3 mm beyond them
+    far = np.linalg.norm(ref - ref[k], axis=1) > 4.0
+    far &= np.linalg.norm(ref - [0, 0, -10.0], axis=1) > 4.0
     np.testing.assert_array_equal(fixed[far], moved[far])  # only the fold's neighbourhood moves
-    same, rep = untangle(ref * 1.1, m.faces, ref)
-    np.testing.assert_array_equal(same, ref * 1.1) and rep["rounds"] == 0
+    (same,), rep = untangle([ref * 1.1], [m.faces], [ref], [None])
+    np.testing.assert_array_equal(same, ref * 1.1)
+    assert rep["rounds"] == 0
+
+    # a child 0.1 mm inside its parent, pushed through it by a local bump: the patch is
+    # affine in the core, so child and parent are apart again
+    child = trimesh.creation.icosphere(subdivisions=3, radius=9.9)
+    rot = trimesh.transformations.rotation_matrix(0.3, [1, 2, 3])[:3, :3]
+    c_ref = child.vertices @ rot.T
+    c_moved = c_ref * 0.8
+    bump = np.exp(-np.sum((c_ref - [10.0, 0, 0]) ** 2, axis=1) / 4.0)
+    c_moved[:, 0] += 0.3 * bump
+    p_moved = ref * 0.8
+    assert len(surfaces_intersect(c_moved, child.faces, p_moved, m.faces))
+    (p_fix, c_fix), rep = untangle(
+        [p_moved, c_moved], [m.faces, child.faces], [ref, c_ref], [None, 0]
+    )
+    assert rep["crossing_faces_left"] == 0
+    assert len(surfaces_intersect(c_fix, child.faces, p_fix, m.faces)) == 0
+    assert rep["max_change_mm"] < 0.5
 
 
 def test_cli_compress_fe_and_compare(breast, tmp_path):
@@ -216,7 +238,9 @@ def test_cli_compress_fe_and_compare(breast, tmp_path):
     assert main(args + ["--target-tets", "12000", "--out", str(out)]) == 0
     rec = json.loads((out / "compression.json").read_text())
     assert rec["model"] == "fe" and abs(rec["thickness_reached_mm"] - 0.6 * h) <= 0.1
-    assert read_phantom(out).outer.vertices.shape == ph.outer.vertices.shape
+    # the carried surface: the original vertices, then those its refinement added
+    n_added = rec["carry"]["refined"]["breast"]["vertices_added"]
+    assert len(read_phantom(out).outer.vertices) == len(ph.outer.vertices) + n_added
     # a thickness the breast cannot reach is a clean error (exit 2), not a traceback
     bad = ["compress", str(tmp_path / "ph"), "--model", "fe", "--thickness", f"{h + 1}"]
     assert main(bad + ["--out", str(tmp_path / "x")]) == 2
