@@ -136,3 +136,21 @@ def test_grid_spacing_is_checked():
 
     with pytest.raises(CompressionError, match="carry_grid_mm"):
         FEOptions(thickness_mm=30.0, carry_grid_mm=0.0)
+
+
+def test_triangle_samples_cover_every_triangle():
+    from scipy.spatial import cKDTree
+
+    from phantomgen.compress_fe import triangle_samples
+
+    rng = np.random.default_rng(5)
+    v = rng.uniform(0.0, 6.0, (30, 3))
+    f = np.array([rng.choice(30, 3, replace=False) for _ in range(40)])
+    s = triangle_samples(v, f, 1.0)
+    assert len(s) > len(v)
+    # random points on the triangles: each within the spacing of a sample
+    b = rng.dirichlet([1, 1, 1], (40, 200))
+    q = np.einsum("tsk,tkd->tsd", b, v[f]).reshape(-1, 3)
+    d, _ = cKDTree(s).query(q)
+    assert d.max() <= 1.0
+    np.testing.assert_array_equal(s[: len(v)], v)
