@@ -10,7 +10,9 @@ would put held nodes inside the plates — or is *fixed* (clamped; only possible
 between the plates).  The displacement is carried onto every fine surface: sampled by barycentric
 interpolation in the undeformed tets (:mod:`phantomgen.carry`) on a 1 mm grid and applied as a
 cubic B-spline, so that nested surfaces 0.04 mm apart do not cross at the kinks of the
-piecewise-linear field (:func:`carry_surfaces`).
+piecewise-linear field (:func:`smooth_displacement`); each surface is refined where that field
+bends over a triangle (:mod:`phantomgen.refine`), and the few crossings left (near-pinches) get
+local affine patches (:func:`untangle`).
 
 This is the only module of ``phantomgen`` that imports ``fem``.
 """
