@@ -9,7 +9,9 @@ FEBio compression, the field's FE peer, takes tens of minutes to hours per breas
 installable here).  Targets (issue): <= 90 s on 2 cores, <= 6 GB.
 
     python benchmarks/compression.py --out benchmarks/results/compression.json
-    python benchmarks/compression.py --grid --out benchmarks/results/compression_grid.json
+    python benchmarks/compression.py --grid --out benchmarks/results/compression_grid_synth.json
+    python benchmarks/compression.py --grid --source default \
+        --out benchmarks/results/compression_grid_default.json
     python benchmarks/compression.py --compare --out benchmarks/results/compression_compare.json
 
 ``--grid``: synthetic subjects 200–2000 mL (``phantomgen.synth``, 1 mm), each CC to 50 %, CC to
@@ -136,21 +138,25 @@ def _one(ph, options) -> dict:
     return out
 
 
-def grid(subjects, source: str = "synth") -> dict:
+def grid(subjects, source: str = "synth", seed: int = 1) -> dict:
     from phantomgen.compress_fe import FEOptions
     from phantomgen.synth import SubjectParams, synthesize_phantom
-    from templates import MorphRequest, morph
+    from templates import DEFAULT_REQUEST, MorphRequest, morph
 
+    if source == "default":  # phantomgen run's subject
+        subjects = [(DEFAULT_REQUEST.volume_ml, DEFAULT_REQUEST.glandular_fraction)]
     rows = []
     axis_mlo = np.array([0.0, np.sqrt(0.5), np.sqrt(0.5)])
     for vol, gf in subjects:
         g_class, t_victre = min(VICTRE, key=lambda c: abs(c[0] - gf))
         try:
-            if source == "morph":
-                ph = morph(MorphRequest(vol, gf, seed=1))
+            if source == "default":
+                ph = morph(DEFAULT_REQUEST)
+            elif source == "morph":
+                ph = morph(MorphRequest(vol, gf, seed=seed))
             else:
-                p = SubjectParams.draw(1, volume_ml=vol, glandular_fraction=gf)
-                ph = synthesize_phantom(p, voxel_mm=1.0, seed=1)
+                p = SubjectParams.draw(seed, volume_ml=vol, glandular_fraction=gf)
+                ph = synthesize_phantom(p, voxel_mm=1.0, seed=seed)
         except ValueError as exc:  # the subject itself could not be built
             rows.append(
                 {"volume_ml": vol, "glandular_fraction": gf, "error": f"synth: {exc}"[:400]}
@@ -236,9 +242,16 @@ def main(argv=None) -> int:
     )
     ap.add_argument(
         "--source",
-        choices=["synth", "morph"],
+        choices=["synth", "morph", "default"],
         default="synth",
-        help="grid subjects: phantomgen.synth at 1 mm, or morphs of the shipped templates",
+        help="grid subjects: phantomgen.synth at 1 mm, morphs of the shipped templates, or "
+        "the default breast (phantomgen run's subject; --subjects ignored)",
+    )
+    ap.add_argument(
+        "--seed",
+        type=int,
+        default=1,
+        help="subject seed of the grid (synth and morph)",
     )
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
@@ -248,8 +261,9 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     if args.grid:
         pairs = [tuple(float(x) for x in p.split(":")) for p in args.subjects.split(",")]
-        result = grid(pairs, args.source)
+        result = grid(pairs, args.source, args.seed)
         result["source"] = args.source
+        result["seed"] = args.seed
     elif args.compare:
         result = compare()
     else:
