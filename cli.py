@@ -25,8 +25,8 @@ def _progress_bar():
 
 
 def cmd_synth(args) -> int:
-    from phantomgen.phantom import write_phantom
-    from phantomgen.synth import SubjectParams, synthesize_phantom
+    from phantomgen.core.phantom import write_phantom
+    from phantomgen.subject.synth import SubjectParams, synthesize_phantom
 
     fixed = {"volume_ml": args.volume, "glandular_fraction": args.glandular}
     params = SubjectParams.draw(args.seed, **{k: v for k, v in fixed.items() if v is not None})
@@ -37,7 +37,7 @@ def cmd_synth(args) -> int:
 
 
 def _fe_options(args, thickness=None, force=None):
-    from phantomgen.compress_fe import FEOptions
+    from phantomgen.compress.fe import FEOptions
 
     return FEOptions(
         thickness_mm=thickness,
@@ -73,9 +73,9 @@ def _fe_progress():
 
 
 def cmd_compress(args) -> int:
-    from phantomgen._io import atomic_write_json
-    from phantomgen.compress import compress_simple
-    from phantomgen.phantom import read_phantom, write_phantom
+    from phantomgen.compress.simple import compress_simple
+    from phantomgen.core.atomic import atomic_write_json
+    from phantomgen.core.phantom import read_phantom, write_phantom
 
     phantom = read_phantom(args.phantom)
     if (args.thickness is None) == (args.force is None):
@@ -94,7 +94,7 @@ def cmd_compress(args) -> int:
             f"(volume change {record['max_abs_relative_volume_change']:.2e}); wrote {args.out}"
         )
         return 0
-    from phantomgen.compress_fe import compress_fe, write_fe_compression
+    from phantomgen.compress.fe import compress_fe, write_fe_compression
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -120,10 +120,10 @@ def cmd_compress(args) -> int:
 
 
 def cmd_compare(args) -> int:
-    from phantomgen._io import atomic_write_json
-    from phantomgen.compare import compare_models, comparison_figure
-    from phantomgen.compress_fe import write_fe_compression
-    from phantomgen.phantom import read_phantom, write_phantom
+    from phantomgen.compress.fe import write_fe_compression
+    from phantomgen.core.atomic import atomic_write_json
+    from phantomgen.core.phantom import read_phantom, write_phantom
+    from phantomgen.pipeline.compare import compare_models, comparison_figure
 
     if (args.thickness is None) == (args.force is None):
         raise SystemExit("phantomgen compare: give exactly one of --thickness MM or --force N")
@@ -167,10 +167,10 @@ def cmd_compare(args) -> int:
 def cmd_project(args) -> int:
     import numpy as np
 
-    from phantomgen._io import atomic_save_npy
-    from phantomgen.geometry import read_view
-    from phantomgen.phantom import read_mesh
-    from phantomgen.project import path_lengths
+    from phantomgen.core.atomic import atomic_save_npy
+    from phantomgen.core.geometry import read_view
+    from phantomgen.core.phantom import read_mesh
+    from phantomgen.xray.project import path_lengths
 
     vertices, faces = read_mesh(args.mesh)
     view = read_view(args.geometry)
@@ -194,12 +194,16 @@ def _shape_coords(text: str | None):
 def _default_subject(kind: str):
     """(subject callable, subject record) of ``phantomgen run``'s embedded default."""
     if kind == "synthetic":
-        from phantomgen.synth import DEFAULT_SEED, default_subject_params, synthesize_phantom
+        from phantomgen.subject.synth import (
+            DEFAULT_SEED,
+            default_subject_params,
+            synthesize_phantom,
+        )
 
         params, seed, voxel = default_subject_params(), DEFAULT_SEED, 0.5
         record = {"kind": "synthetic", "params": params.to_dict(), "seed": seed, "voxel_mm": voxel}
         return (lambda: synthesize_phantom(params, voxel_mm=voxel, seed=seed)), record
-    from phantomgen.version import __version__
+    from phantomgen.core.version import __version__
     from templates import DEFAULT_LIBRARY, DEFAULT_REQUEST, morph
 
     record = {
@@ -212,7 +216,7 @@ def _default_subject(kind: str):
 
 
 def cmd_run(args) -> int:
-    from phantomgen.pipeline import RunConfig, run
+    from phantomgen.pipeline.run import RunConfig, run
 
     subject, record = _default_subject(args.subject)
     doc = run(
@@ -228,8 +232,8 @@ def cmd_run(args) -> int:
 
 
 def cmd_morph(args) -> int:
-    from phantomgen._io import atomic_write_json
-    from phantomgen.phantom import write_phantom
+    from phantomgen.core.atomic import atomic_write_json
+    from phantomgen.core.phantom import write_phantom
     from templates import MorphRequest, draw_size_density, load_library, morph
 
     volume, density, birads = args.volume, args.density, None
@@ -293,11 +297,11 @@ def cmd_templates(args) -> int:
 
 
 def cmd_image(args) -> int:
-    from phantomgen._io import atomic_write_json
-    from phantomgen.imaging import ExposureSettings, simulate, write_images
-    from phantomgen.phantom import read_phantom
-    from phantomgen.systems import load_system
-    from phantomgen.version import __version__
+    from phantomgen.core.atomic import atomic_write_json
+    from phantomgen.core.phantom import read_phantom
+    from phantomgen.core.version import __version__
+    from phantomgen.xray.imaging import ExposureSettings, simulate, write_images
+    from phantomgen.xray.systems import load_system
 
     phantom = read_phantom(args.phantom)
     system = load_system(args.system)
@@ -330,7 +334,7 @@ def cmd_image(args) -> int:
 
 
 def cmd_analyze(args) -> int:
-    from phantomgen.analysis import analyze_file
+    from phantomgen.analysis.realism import analyze_file
 
     out = args.out or str(Path(args.image).with_suffix("")) + "_analysis"
     result = analyze_file(args.image, pixel_mm=args.pixel_mm, out_dir=out)
@@ -342,7 +346,7 @@ def cmd_analyze(args) -> int:
 
 
 def cmd_ct(args) -> int:
-    from phantomgen.ctsim import simulate_ct_file
+    from phantomgen.subject.ctsim import simulate_ct_file
 
     path = simulate_ct_file(args.subject, args.out, seed=args.seed)
     print(f"wrote {path}")
@@ -350,7 +354,7 @@ def cmd_ct(args) -> int:
 
 
 def cmd_segment(args) -> int:
-    from phantomgen.segment import segment_file
+    from phantomgen.subject.segment import segment_file
 
     record = segment_file(
         args.ct,
@@ -372,7 +376,7 @@ def cmd_segment(args) -> int:
 
 
 def cmd_validate(args) -> int:
-    from phantomgen.phantom import read_phantom
+    from phantomgen.core.phantom import read_phantom
 
     phantom = read_phantom(args.phantom)
     for s in phantom.surfaces:
@@ -399,7 +403,7 @@ def _compression_options(p) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from phantomgen.version import __version__
+    from phantomgen.core.version import __version__
 
     p = argparse.ArgumentParser(prog="phantomgen", description=__doc__)
     p.add_argument("--version", action="version", version=f"phantomgen {__version__}")

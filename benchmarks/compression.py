@@ -14,7 +14,8 @@ installable here).  Targets (issue): <= 90 s on 2 cores, <= 6 GB.
         --out benchmarks/results/compression_grid_default.json
     python benchmarks/compression.py --compare --out benchmarks/results/compression_compare.json
 
-``--grid``: synthetic subjects 200–2000 mL (``phantomgen.synth``, 1 mm), each CC to 50 %, CC to
+``--grid``: synthetic subjects 200–2000 mL (``phantomgen.subject.synth``, 1 mm), each CC to
+50 %, CC to
 the VICTRE thickness of its density class that it can reach (60/55/45/35 mm), and MLO to 50 %;
 per run the thickness reached, force, pressure, volume change, min J, inverted elements,
 surface validity and time.  ``--compare``: FE against the simple model on three breasts
@@ -37,8 +38,8 @@ sys.path[:] = [p for p in sys.path if __import__("pathlib").Path(p or ".").resol
 
 import numpy as np  # noqa: E402
 
-from phantomgen._io import atomic_write_json  # noqa: E402
-from phantomgen.version import __version__  # noqa: E402
+from phantomgen.core.atomic import atomic_write_json  # noqa: E402
+from phantomgen.core.version import __version__  # noqa: E402
 
 VICTRE = [(0.05, 60.0), (0.15, 55.0), (0.34, 45.0), (0.60, 35.0)]  # (gland fraction, mm)
 
@@ -79,9 +80,9 @@ def _summary(r: dict) -> dict:
 
 def _child() -> dict:
     """One end-to-end FE compression of the default breast (timed from the phantom)."""
-    from phantomgen.compress import compress_simple
-    from phantomgen.compress_fe import FEOptions, compress_fe
-    from phantomgen.meshcheck import validate_phantom
+    from phantomgen.compress.fe import FEOptions, compress_fe
+    from phantomgen.compress.simple import compress_simple
+    from phantomgen.core.meshcheck import validate_phantom
 
     ph = _default_breast()
     h = float(np.ptp(ph.outer.vertices[:, 2]))
@@ -117,10 +118,10 @@ def speed() -> dict:
 
 
 def _one(ph, options) -> dict:
-    from phantomgen.compress import CompressionError
-    from phantomgen.compress_fe import compress_fe
-    from phantomgen.meshcheck import validate_phantom
-    from phantomgen.phantom import PhantomFormatError
+    from phantomgen.compress.fe import compress_fe
+    from phantomgen.compress.simple import CompressionError
+    from phantomgen.core.meshcheck import validate_phantom
+    from phantomgen.core.phantom import PhantomFormatError
 
     t0 = time.perf_counter()
     try:
@@ -139,8 +140,8 @@ def _one(ph, options) -> dict:
 
 
 def grid(subjects, source: str = "synth", seed: int = 1) -> dict:
-    from phantomgen.compress_fe import FEOptions
-    from phantomgen.synth import SubjectParams, synthesize_phantom
+    from phantomgen.compress.fe import FEOptions
+    from phantomgen.subject.synth import SubjectParams, synthesize_phantom
     from templates import DEFAULT_REQUEST, MorphRequest, morph
 
     if source == "default":  # phantomgen run's subject
@@ -208,8 +209,8 @@ def grid(subjects, source: str = "synth", seed: int = 1) -> dict:
 
 
 def compare() -> dict:
-    from phantomgen.compare import compare_models
-    from phantomgen.compress_fe import FEOptions
+    from phantomgen.compress.fe import FEOptions
+    from phantomgen.pipeline.compare import compare_models
     from templates import MorphRequest, morph
 
     breasts = [
@@ -244,7 +245,7 @@ def main(argv=None) -> int:
         "--source",
         choices=["synth", "morph", "default"],
         default="synth",
-        help="grid subjects: phantomgen.synth at 1 mm, morphs of the shipped templates, or "
+        help="grid subjects: phantomgen.subject.synth at 1 mm, morphs of the shipped templates, or "
         "the default breast (phantomgen run's subject; --subjects ignored)",
     )
     ap.add_argument(

@@ -4,7 +4,7 @@ Usage::
 
     python benchmarks/imaging.py [--quick] [--out FILE.json]
 
-Times ``phantomgen.imaging.simulate`` + ``write_images`` for a DM image and a
+Times ``phantomgen.xray.imaging.simulate`` + ``write_images`` for a DM image and a
 25-view DBT sweep (Siemens Mammomat Inspiration preset; the field of view follows
 the compressed breast) of the default subject compressed to 50 mm, and reports the
 peak RSS.  Targets (imaging-chain issue): DM <= 15 s, sweep <= 300 s on one core.
@@ -27,10 +27,10 @@ import resource  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
 
-from phantomgen.compress import compress_simple  # noqa: E402
-from phantomgen.imaging import ExposureSettings, simulate, write_images  # noqa: E402
-from phantomgen.synth import DEFAULT_SEED, default_subject_params, synthesize_phantom  # noqa: E402
-from phantomgen.systems import PRESETS  # noqa: E402
+from phantomgen.compress.simple import compress_simple  # noqa: E402
+from phantomgen.subject.synth import DEFAULT_SEED, default_subject_params, synthesize_phantom  # noqa: E402
+from phantomgen.xray.imaging import ExposureSettings, simulate, write_images  # noqa: E402
+from phantomgen.xray.systems import PRESETS  # noqa: E402
 
 
 def main() -> None:

@@ -2,7 +2,7 @@
 
 Default (speed): one morph of the shipped library (600 mL, 20 % glandular, seed 0, 1 mm
 voxels) in a fresh single-threaded process, with and without surfaces, against the peer in
-the same run: phantomgen.synth's procedural subject of the same size and density (0.5 mm
+the same run: phantomgen.subject.synth's procedural subject of the same size and density (0.5 mm
 labels, what ``phantomgen run`` used before; VICTRE's procedural generator is the field's
 equivalent and takes far longer).  Targets (issue): <= 20 s, <= 4 GB.
 
@@ -33,8 +33,8 @@ for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import numpy as np  # noqa: E402
 
-from phantomgen._io import atomic_write_json  # noqa: E402
-from phantomgen.version import __version__  # noqa: E402
+from phantomgen.core.atomic import atomic_write_json  # noqa: E402
+from phantomgen.core.version import __version__  # noqa: E402
 
 
 def _peak_gb() -> float:
@@ -54,9 +54,9 @@ def _child(kind: str, surfaces: bool) -> dict:
             "templates": [t["name"] for t in ph.provenance["templates"]],
         }
     else:
-        from phantomgen.phantom import glandular_fraction
-        from phantomgen.surfaces import surfaces_from_labels
-        from phantomgen.synth import SubjectParams, synthesize
+        from phantomgen.core.phantom import glandular_fraction
+        from phantomgen.subject.surfaces import surfaces_from_labels
+        from phantomgen.subject.synth import SubjectParams, synthesize
 
         vol = synthesize(SubjectParams(volume_ml=600.0, glandular_fraction=0.20), 0.5, 0)
         if surfaces:
@@ -93,8 +93,8 @@ def speed() -> dict:
 
 
 def grid(volumes, densities, seeds) -> dict:
-    from phantomgen.meshcheck import validate_phantom
-    from phantomgen.phantom import glandular_fraction
+    from phantomgen.core.meshcheck import validate_phantom
+    from phantomgen.core.phantom import glandular_fraction
     from templates import MorphRequest, load_library, morph
 
     lib = load_library()
@@ -145,10 +145,10 @@ def grid(volumes, densities, seeds) -> dict:
 def diversity(shapes, volume=600.0, gf=0.2) -> dict:
     import trimesh
 
-    from phantomgen.analysis import analyze
-    from phantomgen.compress import compress_simple
-    from phantomgen.imaging import ExposureSettings, simulate
-    from phantomgen.systems import PRESETS
+    from phantomgen.analysis.realism import analyze
+    from phantomgen.compress.simple import compress_simple
+    from phantomgen.xray.imaging import ExposureSettings, simulate
+    from phantomgen.xray.systems import PRESETS
     from templates import MorphRequest, load_library, morph
 
     lib = load_library()

@@ -5,11 +5,11 @@ Usage::
     python benchmarks/projector.py [--quick] [--out FILE.json] [--profile]
 
 Both methods compute, for the same mesh(es) and the same rays (source to every
-pixel centre of a :class:`phantomgen.geometry.View`), the path length inside a
+pixel centre of a :class:`phantomgen.core.geometry.View`), the path length inside a
 closed outward-oriented surface as ``Σ sign(n·d) · t`` over the crossed
 triangles (``t`` the distance from the source):
 
-* **ours**: :func:`phantomgen.project.path_lengths` with its default arguments
+* **ours**: :func:`phantomgen.xray.project.path_lengths` with its default arguments
   (float32 output, closedness check on), once per surface, images summed;
 * **embree**: ``trimesh.ray.ray_pyembree.RayMeshIntersector.intersects_location
   (origins, directions, multiple_hits=True)`` on one scene holding every surface
@@ -39,8 +39,8 @@ Cases (full run):
    source; 1000×1000 and 3000×1500 pixels.  The pitch is chosen per axis so the
    sphere's shadow (about 197 mm across) fills ~69 % of a 210 mm × 210 mm
    detector in both shapes (3000×1500: 0.07 mm along rows, 0.14 mm along columns).
-2. ``phantom_*``: the default subject (:func:`phantomgen.synth.synthesize_phantom`)
-   compressed to 50 mm CC (:func:`phantomgen.compress.compress_simple`), all its
+2. ``phantom_*``: the default subject (:func:`phantomgen.subject.synth.synthesize_phantom`)
+   compressed to 50 mm CC (:func:`phantomgen.compress.simple.compress_simple`), all its
    surfaces; the 0° CC view of :data:`SIEMENS_LIKE` at 3000×1500 (0.085 mm) and a
    hand-built 1000×1000 view with the same source and detector plane and a
    coarser pitch that holds the breast's shadow; and the 25-view ±25° sweep at
@@ -105,8 +105,8 @@ from pathlib import Path
 
 import numpy as np
 
-from phantomgen.geometry import SIEMENS_LIKE, View, breast_views
-from phantomgen.project import path_lengths
+from phantomgen.core.geometry import SIEMENS_LIKE, View, breast_views
+from phantomgen.xray.project import path_lengths
 
 GIB = 1 << 30
 MIB = 1 << 20
@@ -136,10 +136,10 @@ def icosphere_view(shape: tuple[int, int]) -> View:
 def phantom_meshes(voxel_mm: float):
     """The default subject, compressed 50 mm CC: list of (vertices, faces), and bounds.
 
-    Raises whatever :mod:`phantomgen.synth` raises while it (or what it needs) is missing.
+    Raises whatever :mod:`phantomgen.subject.synth` raises while it (or what it needs) is missing.
     """
-    from phantomgen.compress import compress_simple
-    from phantomgen.synth import default_subject_params, synthesize_phantom
+    from phantomgen.compress.simple import compress_simple
+    from phantomgen.subject.synth import default_subject_params, synthesize_phantom
 
     phantom = synthesize_phantom(default_subject_params(), voxel_mm=voxel_mm)
     compressed, _ = compress_simple(phantom, 50.0, "cc")

@@ -1,4 +1,4 @@
-"""Time and memory of phantomgen.segment on a volume of the seed's size (768 x 768 x 255).
+"""Time and memory of phantomgen.subject.segment on a volume of the seed's size (768 x 768 x 255).
 
 The seed's scanner reconstructs 255 slices of 768 x 768 pixels (250 µm in plane, 500 µm
 slices).  Target (issue #4): such a volume segmented in <= 5 min on 2 cores with a peak
@@ -7,7 +7,7 @@ memory <= 8 GB.
 The volume: a large synthetic subject (``SUBJECT``) synthesized at 0.5 mm, its label
 volume padded with air to 384 x 384 x 255 voxels (centred in z and y; all extra x
 slices beyond the nipple, the chest wall stays at x = 0) and simulated with
-``phantomgen.ctsim`` at the default 0.25 x 0.25 x 0.5 mm grid, which doubles z and y:
+``phantomgen.subject.ctsim`` at the default 0.25 x 0.25 x 0.5 mm grid, which doubles z and y:
 exactly 768 x 768 x 255 CT voxels (slice axis 2).  The padded air gets the simulator's
 noise like the rest of the field of view.  The CT is written as uncompressed NIfTI
 (``.nii``) and the truth labels as ``.npy`` to ``--cache`` (reused if present).
@@ -75,10 +75,10 @@ def _pad_labels(lab: np.ndarray, target) -> tuple[np.ndarray, list]:
 
 def build_ct(cache: Path) -> dict:
     """Synthesize the subject, pad its labels, simulate the CT; write both to ``cache``."""
-    from phantomgen.ctsim import CTSimParams, simulate_ct
-    from phantomgen.ctvolume import write_ct
-    from phantomgen.phantom import LabelVolume, glandular_fraction
-    from phantomgen.synth import SubjectParams, synthesize
+    from phantomgen.core.phantom import LabelVolume, glandular_fraction
+    from phantomgen.subject.ctsim import CTSimParams, simulate_ct
+    from phantomgen.subject.ctvolume import write_ct
+    from phantomgen.subject.synth import SubjectParams, synthesize
 
     name, vol, gf, seed = SUBJECT
     t0 = time.perf_counter()
@@ -122,8 +122,8 @@ def worker(ct_path: str, out_dir: str, surfaces: bool) -> None:
     """Read the CT, reset the peak RSS, segment; write record.json and labels.npy."""
     import resource
 
-    from phantomgen.ctvolume import read_ct
-    from phantomgen.segment import SegmentParams, segment_volume
+    from phantomgen.subject.ctvolume import read_ct
+    from phantomgen.subject.segment import SegmentParams, segment_volume
 
     t0 = time.perf_counter()
     ct = read_ct(ct_path)
@@ -167,10 +167,10 @@ def main(argv=None):
     if args.worker:
         worker(args.worker[0], args.worker[1], args.surfaces)
         return
-    from phantomgen._io import atomic_write_json, json_dumps
-    from phantomgen.phantom import LabelVolume
-    from phantomgen.segment import evaluate, truth_on_grid
-    from phantomgen.version import __version__
+    from phantomgen.core.atomic import atomic_write_json, json_dumps
+    from phantomgen.core.phantom import LabelVolume
+    from phantomgen.core.version import __version__
+    from phantomgen.subject.segment import evaluate, truth_on_grid
 
     cache = Path(args.cache)
     if args.rebuild or not (cache / "ct.json").exists() or not (cache / "ct.nii").exists():

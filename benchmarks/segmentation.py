@@ -1,7 +1,8 @@
-"""Validation of phantomgen.segment on simulated breast CT of synthetic subjects (known truth).
+"""Validation of phantomgen.subject.segment on simulated breast CT of synthetic subjects
+(known truth).
 
 For each subject: synthesize labels (0.5 mm), simulate a CT at the default grid
-(0.25 x 0.25 x 0.5 mm, phantomgen.ctsim defaults), segment it with the default
+(0.25 x 0.25 x 0.5 mm, phantomgen.subject.ctsim defaults), segment it with the default
 SegmentParams (surfaces off: this measures the segmentation) and compare with the
 truth resampled to the CT grid by nearest neighbour.  Prints JSON; with --out writes it.
 
@@ -29,17 +30,17 @@ import time
 
 import numpy as np
 
-from phantomgen._io import atomic_write_json, json_dumps
-from phantomgen.ctsim import CTSimParams, noise_sigma, simulate_ct
-from phantomgen.segment import (
+from phantomgen.core.atomic import atomic_write_json, json_dumps
+from phantomgen.core.version import __version__
+from phantomgen.subject.ctsim import CTSimParams, noise_sigma, simulate_ct
+from phantomgen.subject.segment import (
     SegmentParams,
     breast_mask,
     estimate_noise_sigma,
     roi_noise_table,
     segment_volume,
 )
-from phantomgen.synth import SubjectParams, synthesize
-from phantomgen.version import __version__
+from phantomgen.subject.synth import SubjectParams, synthesize
 
 #: (name, volume mL, glandular fraction, shape/texture seed)
 SUBJECTS = (

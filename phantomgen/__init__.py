@@ -1,13 +1,13 @@
 """phantomgen: computational breast phantoms and x-ray imaging of them.
 
 Stages (each a plain function on plain data): synthetic subjects
-(:mod:`phantomgen.synth`), label volume -> surfaces (:mod:`phantomgen.surfaces`),
-the seed paper's simple compression (:mod:`phantomgen.compress`), cone-beam
-geometry (:mod:`phantomgen.geometry`) and the L-buffer projector
-(:mod:`phantomgen.project`).
+(:mod:`phantomgen.subject.synth`), label volume -> surfaces (:mod:`phantomgen.subject.surfaces`),
+the seed paper's simple compression (:mod:`phantomgen.compress.simple`), cone-beam
+geometry (:mod:`phantomgen.core.geometry`) and the L-buffer projector
+(:mod:`phantomgen.xray.project`).
 """
 
-from .phantom import (
+from phantomgen.core.phantom import (
     SEED_LABELS,
     LabelVolume,
     PhantomFormatError,
@@ -16,7 +16,7 @@ from .phantom import (
     read_phantom,
     write_phantom,
 )
-from .version import __version__
+from phantomgen.core.version import __version__
 
 __all__ = [
     "SEED_LABELS",

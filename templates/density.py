@@ -14,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 from scipy import ndimage
 
-from phantomgen.phantom import GLANDULAR_WEIGHTS
+from phantomgen.core.phantom import GLANDULAR_WEIGHTS
 
 _W25, _W75, _W100 = GLANDULAR_WEIGHTS[3], GLANDULAR_WEIGHTS[4], GLANDULAR_WEIGHTS[5]
 
@@ -175,7 +175,7 @@ def conform_to_surfaces(
 ) -> np.ndarray:
     """The labels the phantom's surfaces will enclose (surfaces_from_labels' blur, level 1/2).
 
-    ``phantomgen.surfaces.surfaces_from_labels`` blurs each level's indicator and takes its
+    ``phantomgen.subject.surfaces.surfaces_from_labels`` blurs each level's indicator and takes its
     level-1/2 surface, so sheets thinner than ~1.35 sigma and tiny components vanish: the
     surfaces hold ~1-2 percentage points less gland than the labels they come from.  Labels
     rebuilt from the same blurred, nested fields (a voxel's class is the number of fields
@@ -194,7 +194,7 @@ def conform_to_surfaces(
     -------
     (nz, ny, nx) uint8
     """
-    from phantomgen.surfaces import SEED_LEVELS, default_sampling, level_fields
+    from phantomgen.subject.surfaces import SEED_LEVELS, default_sampling, level_fields
 
     sigma = default_sampling(spacing_mm)[1] if sigma_vox is None else float(sigma_vox)
     pad = int(np.ceil(3.0 * sigma)) + 1

@@ -12,7 +12,8 @@ On disk a library is a folder::
 
 A template keeps the segmented label volume (resampled to about ``TEMPLATE_VOXEL_MM`` by
 nearest neighbour) and its outer surface; the inner surfaces are rebuilt from the labels when
-needed (``phantomgen.surfaces.surfaces_from_labels``), which keeps the shipped library small.
+needed (``phantomgen.subject.surfaces.surfaces_from_labels``),
+which keeps the shipped library small.
 The default library (``templates/data/library``) is built by ``tools/build_templates.py``.
 """
 
@@ -25,8 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
-from phantomgen._io import atomic_save_npy, atomic_write_bytes, atomic_write_json
-from phantomgen.phantom import (
+from phantomgen.core.atomic import atomic_save_npy, atomic_write_bytes, atomic_write_json
+from phantomgen.core.phantom import (
     GLANDULAR_WEIGHTS,
     LabelVolume,
     PhantomFormatError,
@@ -39,7 +40,7 @@ from phantomgen.phantom import (
     read_phantom,
     write_phantom,
 )
-from phantomgen.version import __version__
+from phantomgen.core.version import __version__
 
 from .correspond import LANDMARKS, chest_wall_vertices, landmarks, register
 
@@ -150,7 +151,7 @@ def fgt_level_fractions(labels: np.ndarray) -> tuple[float, float, float]:
 
 def outer_surface(labels: LabelVolume) -> Surface:
     """The outer (skin) surface of a label volume, closed and checked."""
-    from phantomgen.surfaces import SEED_LEVELS, surfaces_from_labels
+    from phantomgen.subject.surfaces import SEED_LEVELS, surfaces_from_labels
 
     return surfaces_from_labels(labels, levels=SEED_LEVELS[:1])[0]
 
@@ -173,7 +174,7 @@ def build_reference(subject: SurfacePhantom, library: str | Path, faces: int = R
     """
     import fast_simplification
 
-    from phantomgen.meshcheck import surface_problems
+    from phantomgen.core.meshcheck import surface_problems
 
     if subject.label_volume is None:
         raise TemplateError("the reference subject has no label volume")
@@ -319,7 +320,7 @@ def read_subject(folder: str | Path) -> SurfacePhantom:
         entry = doc.get("label_volume")
         if not entry or doc.get("surfaces"):
             raise TemplateError(f"{folder}: {exc}") from exc
-        from phantomgen.phantom import _read_labels
+        from phantomgen.core.phantom import _read_labels
 
         labels = _read_labels(folder / entry["file"], entry)
         return SurfacePhantom((), labels, doc.get("provenance", {}))

@@ -19,7 +19,7 @@
    The labels are then conformed to what the surfaces will enclose (the surfaces' blur
    removes ~1-2 points of the thinnest gland) and the cut level is moved by secant steps
    until the *conformed* labels — hence the surfaces — hold the requested fraction.
-6. Surfaces: :func:`phantomgen.surfaces.surfaces_from_labels` (closed, manifold, nested,
+6. Surfaces: :func:`phantomgen.subject.surfaces.surfaces_from_labels` (closed, manifold, nested,
    checked).
 """
 
@@ -31,14 +31,14 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 from scipy import ndimage
 
-from phantomgen.phantom import (
+from phantomgen.core.phantom import (
     GLANDULAR_WEIGHTS,
     LabelVolume,
     SurfacePhantom,
     glandular_fraction,
     mesh_volume,
 )
-from phantomgen.version import __version__
+from phantomgen.core.version import __version__
 
 from .density import assign_tissues, conform_to_surfaces, depth_below_skin
 from .library import TemplateLibrary, load_library
@@ -437,7 +437,7 @@ def morph(
         except DensityError as exc:
             raise MorphError(str(exc)) from exc
 
-    from phantomgen.surfaces import SurfaceExtractionError, default_sampling
+    from phantomgen.subject.surfaces import SurfaceExtractionError, default_sampling
 
     base = {
         "source": "templates.morph",
@@ -476,7 +476,7 @@ def morph(
             report("morph", 5, 5)
             return SurfacePhantom((), volume, provenance)
         report("morph", 4, 5)
-        from phantomgen.surfaces import surfaces_from_labels
+        from phantomgen.subject.surfaces import surfaces_from_labels
 
         # No simplification of the skin: checking a simplified skin against the 1 mm
         # interior costs minutes (large triangles next to many small ones).  Surfaces come

@@ -60,7 +60,7 @@ Correlation -- ``rho = -0.5`` is **assumed**.  No published correlation between
 sign and rough size are supported by a UK stepwedge study of 1,289 screening
 women (volumetric density vs compressed breast thickness r = -0.65, vs body
 weight r = -0.45, vs BMI r = -0.48; Pearson); the value matches the one already
-used by ``phantomgen.synth.SubjectParams.draw``.  Pass a different
+used by ``phantomgen.subject.synth.SubjectParams.draw``.  Pass a different
 :class:`SizeDensityModel` to change it.
 
 BI-RADS density categories

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from phantomgen.phantom import mesh_volume
+from phantomgen.core.phantom import mesh_volume
 
 from .correspond import chest_wall_vertices, landmark_indices
 

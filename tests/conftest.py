@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from phantomgen.phantom import Surface, SurfacePhantom
+from phantomgen.core.phantom import Surface, SurfacePhantom
 
 
 def ellipsoid(axes, centre, subdivisions=3):

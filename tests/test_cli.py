@@ -7,9 +7,9 @@ import pytest
 import trimesh
 
 from cli import main
-from phantomgen.geometry import View
-from phantomgen.phantom import read_phantom, write_phantom
-from phantomgen.project import path_lengths
+from phantomgen.core.geometry import View
+from phantomgen.core.phantom import read_phantom, write_phantom
+from phantomgen.xray.project import path_lengths
 
 
 @pytest.fixture
@@ -121,7 +121,7 @@ def test_synth_writes_a_valid_deterministic_subject(tmp_path, capsys):
 
 
 def test_ct_simulates_a_subject_and_rejects_one_without_labels(tmp_path, nested_phantom, capsys):
-    from phantomgen.ctvolume import read_ct
+    from phantomgen.subject.ctvolume import read_ct
 
     subject = tmp_path / "subject"
     args = ["synth", "--seed", "2", "--voxel", "2", "--volume", "150", "--glandular", "0.2"]

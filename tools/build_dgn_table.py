@@ -8,7 +8,7 @@ Usage::
 
 Grid: energies 5-50 keV in 1 keV steps, thickness 20-110 mm in 10 mm steps, glandular fraction
 0, 0.1, 0.25, 0.5, 0.75, 1 (by weight); skin 1.45 mm, radius 100 mm (semicircular breast,
-parallel beam; see :mod:`phantomgen.dosimetry`).
+parallel beam; see :mod:`phantomgen.xray.dosimetry`).
 
 Photons per point: ``--photons`` (default 250 000) at 8-50 keV; the lowest energies, where
 only a small fraction of the photons crosses the skin, get more (5 keV: 20×, 6-7 keV: 4×), so
@@ -35,8 +35,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from phantomgen.dosimetry import DEFAULT_TABLE, dgn_monoenergetic  # noqa: E402
-from phantomgen.version import __version__  # noqa: E402
+from phantomgen.core.version import __version__  # noqa: E402
+from phantomgen.xray.dosimetry import DEFAULT_TABLE, dgn_monoenergetic  # noqa: E402
 
 ENERGIES_KEV = np.arange(5.0, 50.0 + 0.5, 1.0)
 THICKNESS_MM = np.arange(20.0, 110.0 + 0.5, 10.0)

@@ -1,8 +1,9 @@
 """Build the default template library: synthetic subjects -> simulated breast CT -> segmentation.
 
-The whole seed path runs for every template: a synthetic subject (phantomgen.synth, 0.5 mm
+The whole seed path runs for every template: a synthetic subject (phantomgen.subject.synth, 0.5 mm
 labels) is imaged by the breast-CT simulator at its default grid (0.25 x 0.25 x 0.5 mm), the
-CT is segmented by phantomgen.segment with its default parameters, and the *segmented* labels
+CT is segmented by phantomgen.subject.segment with its default parameters, and the *segmented*
+labels
 become the template (templates.library.add_template: labels kept at ~0.5 mm, outer surface,
 landmarks, correspondence with the library's reference surface).  The synthetic truth is
 used only to record how well the segmentation did (Dice, glandular fraction).
@@ -23,12 +24,12 @@ import sys
 import time
 from pathlib import Path
 
-from phantomgen._io import atomic_write_json
-from phantomgen.ctsim import CTSimParams, simulate_ct
-from phantomgen.phantom import SurfacePhantom, write_phantom
-from phantomgen.segment import SegmentParams, segment_volume
-from phantomgen.synth import SubjectParams, synthesize
-from phantomgen.version import __version__
+from phantomgen.core.atomic import atomic_write_json
+from phantomgen.core.phantom import SurfacePhantom, write_phantom
+from phantomgen.core.version import __version__
+from phantomgen.subject.ctsim import CTSimParams, simulate_ct
+from phantomgen.subject.segment import SegmentParams, segment_volume
+from phantomgen.subject.synth import SubjectParams, synthesize
 
 #: (name, volume mL, glandular fraction, shape/texture seed): 200-2000 mL, 5-60 %, a spread
 #: of drawn shapes (SubjectParams.draw with the seed; size and density fixed).
@@ -63,8 +64,8 @@ def segment_subject(name: str, volume_ml: float, gf: float, seed: int, stage: Pa
     del ct
     ev = res.record.get("evaluation", {})
     provenance = {
-        "source": "tools/build_templates.py: phantomgen.synth -> phantomgen.ctsim -> "
-        "phantomgen.segment",
+        "source": "tools/build_templates.py: phantomgen.subject.synth -> "
+        "phantomgen.subject.ctsim -> phantomgen.subject.segment",
         "software": {"phantomgen": __version__},
         "subject": {
             "name": name,

@@ -12,8 +12,8 @@ from pathlib import Path
 import numpy as np
 import pyvista as pv
 
-from phantomgen.compare import compare_models, comparison_figure
-from phantomgen.compress_fe import FEOptions, plot_force_thickness
+from phantomgen.compress.fe import FEOptions, plot_force_thickness
+from phantomgen.pipeline.compare import compare_models, comparison_figure
 from templates import DEFAULT_REQUEST, morph
 
 pv.OFF_SCREEN = True

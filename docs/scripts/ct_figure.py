@@ -15,8 +15,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from phantomgen.ctsim import CTSimParams, cupping_profile, noise_sigma, simulate_ct  # noqa: E402
-from phantomgen.synth import DEFAULT_SEED, default_subject_params, synthesize  # noqa: E402
+from phantomgen.subject.ctsim import CTSimParams, cupping_profile, noise_sigma, simulate_ct  # noqa: E402
+from phantomgen.subject.synth import DEFAULT_SEED, default_subject_params, synthesize  # noqa: E402
 
 img = Path(__file__).resolve().parents[1] / "img"
 voxel = float(sys.argv[1]) if len(sys.argv) > 1 else 0.5

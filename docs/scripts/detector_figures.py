@@ -14,8 +14,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from phantomgen import detector as det  # noqa: E402
-from phantomgen.materials import linear_attenuation_per_mm  # noqa: E402
-from phantomgen.spectra import make_spectrum  # noqa: E402
+from phantomgen.xray.materials import linear_attenuation_per_mm  # noqa: E402
+from phantomgen.xray.spectra import make_spectrum  # noqa: E402
 
 img = Path(__file__).resolve().parents[1] / "img"
 model = det.DetectorModel()

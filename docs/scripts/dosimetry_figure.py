@@ -12,8 +12,8 @@ import numpy as np
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-from phantomgen.dosimetry import dgn_monoenergetic, load_dgn_table, spectral_dgn  # noqa: E402
-from phantomgen.spectra import PRESETS, make_spectrum, muen_rho_air  # noqa: E402
+from phantomgen.xray.dosimetry import dgn_monoenergetic, load_dgn_table, spectral_dgn  # noqa: E402
+from phantomgen.xray.spectra import PRESETS, make_spectrum, muen_rho_air  # noqa: E402
 
 img = Path(__file__).resolve().parents[1] / "img"
 tab = load_dgn_table()
@@ -57,7 +57,7 @@ ax.set_ylim(bottom=0)
 ax.legend(fontsize=7, frameon=False, loc="upper left")
 ax.set_title("W/Rh 28 kVp (50 µm Rh, SpekPy)", fontsize=9)
 fig.suptitle(
-    f"phantomgen.dosimetry DgN table (skin {tab.skin_mm:g} mm, R {tab.radius_mm:g} mm, "
+    f"phantomgen.xray.dosimetry DgN table (skin {tab.skin_mm:g} mm, R {tab.radius_mm:g} mm, "
     "parallel beam)",
     fontsize=9,
 )

@@ -12,11 +12,11 @@ from pathlib import Path
 import numpy as np
 import pydicom
 
-from phantomgen.analysis import analyze, plot_analysis
-from phantomgen.geometry import breast_views
-from phantomgen.phantom import read_phantom
-from phantomgen.project import path_lengths
-from phantomgen.systems import PRESETS
+from phantomgen.analysis.realism import analyze, plot_analysis
+from phantomgen.core.geometry import breast_views
+from phantomgen.core.phantom import read_phantom
+from phantomgen.xray.project import path_lengths
+from phantomgen.xray.systems import PRESETS
 
 run_dir = Path(sys.argv[1])
 img_dir = Path(__file__).resolve().parents[1] / "img"

@@ -13,7 +13,7 @@ import numpy as np
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-from phantomgen.phantom import read_phantom  # noqa: E402
+from phantomgen.core.phantom import read_phantom  # noqa: E402
 
 run_dir = Path(sys.argv[1])
 img = Path(__file__).resolve().parents[1] / "img"

@@ -23,9 +23,9 @@ import numpy as np  # noqa: E402
 from matplotlib.colors import ListedColormap  # noqa: E402
 from scipy import ndimage  # noqa: E402
 
-from phantomgen.ctsim import CTSimParams, simulate_ct  # noqa: E402
-from phantomgen.segment import SegmentParams, segment_volume, truth_on_grid  # noqa: E402
-from phantomgen.synth import SubjectParams, synthesize  # noqa: E402
+from phantomgen.subject.ctsim import CTSimParams, simulate_ct  # noqa: E402
+from phantomgen.subject.segment import SegmentParams, segment_volume, truth_on_grid  # noqa: E402
+from phantomgen.subject.synth import SubjectParams, synthesize  # noqa: E402
 
 img = Path(__file__).resolve().parents[1] / "img"
 name, vol, gf, seed = "small_dense", 300.0, 0.35, 11

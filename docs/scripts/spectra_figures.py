@@ -11,7 +11,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-from phantomgen.spectra import PRESETS, SpectrumSpec, make_spectrum  # noqa: E402
+from phantomgen.xray.spectra import PRESETS, SpectrumSpec, make_spectrum  # noqa: E402
 
 img = Path(__file__).resolve().parents[1] / "img"
 DISTANCE_MM = 650.0
@@ -33,7 +33,7 @@ ax.set_ylabel("fraction of photons per keV")
 ax.set_xlim(5, 31)
 ax.set_ylim(bottom=0)
 ax.legend(fontsize=7, frameon=False)
-ax.set_title("phantomgen.spectra PRESETS (SpekPy, 0.5 mm Be, 12°, no paddle)", fontsize=9)
+ax.set_title("phantomgen.xray.spectra PRESETS (SpekPy, 0.5 mm Be, 12°, no paddle)", fontsize=9)
 fig.tight_layout()
 fig.savefig(img / "spectra_presets.png")
 

@@ -11,10 +11,10 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 from matplotlib.colors import ListedColormap
 
-from phantomgen.meshcheck import validate_phantom
-from phantomgen.phantom import SurfacePhantom, glandular_fraction
-from phantomgen.surfaces import surfaces_from_labels
-from phantomgen.synth import DEFAULT_SEED, default_subject_params, synthesize
+from phantomgen.core.meshcheck import validate_phantom
+from phantomgen.core.phantom import SurfacePhantom, glandular_fraction
+from phantomgen.subject.surfaces import surfaces_from_labels
+from phantomgen.subject.synth import DEFAULT_SEED, default_subject_params, synthesize
 
 p = default_subject_params()
 t0 = time.perf_counter()

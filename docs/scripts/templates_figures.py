@@ -16,7 +16,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pyvista as pv  # noqa: E402
 
-from phantomgen.phantom import glandular_fraction  # noqa: E402
+from phantomgen.core.phantom import glandular_fraction  # noqa: E402
 from templates import MorphRequest, load_library, morph  # noqa: E402
 from templates.shape import sized_shape  # noqa: E402
 

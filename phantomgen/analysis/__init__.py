@@ -1,0 +1,1 @@
+"""Analysis of simulated images: realism measures β and fractal dimension (:mod:`.realism`)."""

@@ -1,0 +1,1094 @@
+"""Finite-element breast compression: the adapter between a phantom and ``fem``.
+
+The breast's outer surface is tetrahedralized (:mod:`phantomgen.compress.tetmesh`), every tet gets
+neo-Hookean moduli mixed from the tissues inside it (:mod:`.tissue_mechanics`), and
+``fem`` presses it between two rigid, frictionless plates that close symmetrically about the
+breast's mid-plane (the same frame as the simple model, so the two models are compared on the
+same geometry).  The chest wall (x = 0) either *slides* — held along x, free in its plane, the
+default: a breast-CT chest-wall face is taller than any compressed thickness, and a clamped face
+would put held nodes inside the plates — or is *fixed* (clamped; only possible when the face fits
+between the plates).  The displacement is carried onto every fine surface: sampled by barycentric
+interpolation in the undeformed tets (:mod:`.carry`) on a 1 mm grid and applied as a
+cubic B-spline, so that nested surfaces 0.04 mm apart do not cross at the kinks of the
+piecewise-linear field (:func:`smooth_displacement`); each surface is refined where that field
+bends over a triangle (:mod:`.refine`), and the few crossings left (near-pinches) get
+local affine patches (:func:`untangle`).
+
+This is the only module of ``phantomgen`` that imports ``fem``.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+import fem
+from phantomgen.compress.carry import carry_points
+from phantomgen.compress.refine import refine_to_map
+from phantomgen.compress.simple import CompressionError, paddle_frame, volume_changes
+from phantomgen.compress.tetmesh import TetMeshError, TetResult, tetrahedralize
+from phantomgen.compress.tissue_mechanics import (
+    BASE_TISSUES,
+    MechanicsError,
+    base_fractions,
+    load_mechanics,
+    material_fractions_from_labels,
+    material_fractions_from_surfaces,
+    material_ids,
+    mixed_moduli,
+)
+from phantomgen.core.phantom import Surface, SurfacePhantom
+from phantomgen.core.version import __version__
+
+G_MS2 = 9.81
+# Smallest compressed/uncompressed ratio accepted: beyond 4:1 the lateral stretch exceeds 2
+# and linear tets of breast size invert long before the plates meet.
+MIN_RATIO = 0.25
+# B-spline knot spacing of the carried displacement (mm): the kinks of the piecewise-linear FE
+# field are smoothed over ~±2 mm, well below the tet size (~4–6 mm) and the plate contact scale.
+CARRY_GRID_MM = 1.0
+# Largest gap (mm) between a carried flat triangle and the field's image of it: well under the
+# 0.04 mm between a nested surface and the parent it shares a boundary with.
+CARRY_TOL_MM = 0.01
+# Clinical reference values printed beside the results (DESIGN.md "Reference numbers").
+CLINICAL = {
+    "mean_force_N": 100.0,
+    "force_source": "UK screening mean compression force ~100 N",
+    "pressure_quintiles_kpa": [7.7, 9.3, 10.8, 13.0],
+    "pressure_source": "Dutch screening contact-pressure quintiles (de Groot et al.)",
+    "caveat": (
+        "the model's plates meet the breast only; clinically part of the force goes into the "
+        "chest wall and axilla under the paddle edge, and clinical contact areas include tissue "
+        "pulled from the chest, so model forces and pressures are lower bounds"
+    ),
+}
+
+
+@dataclass(frozen=True)
+class FEOptions:
+    """Set-up of one FE compression.
+
+    Attributes
+    ----------
+    thickness_mm, force_n : float or None
+        Exactly one: the target plate separation (mm) or the target plate force (N).
+    view : {"cc", "mlo"}
+    mlo_angle_deg : float
+        Paddle angle about the nipple axis for MLO.
+    chest_wall : {"sliding", "fixed"}
+        Sliding: u_x = 0 on the x = 0 face, free in its plane (one node also held along the
+        transverse axis to remove the rigid sliding mode).  Fixed: the face is clamped.
+    gravity : bool
+        Prone-to-upright pre-load, applied with the compression: the body force
+        ρ (g_upright − g_prone) with g_prone = +x (the pendant breast of the CT) and
+        g_upright = −z.
+    mesher : {"tetgen", "ftetwild"}
+    target_tets : int
+        Approximate element count (:func:`phantomgen.compress.tetmesh.tetrahedralize`).
+    surface_edge_mm : float or None
+        Edge of the coarsened outer surface, mm (default: the interior edge); a finer
+        boundary follows the fine surface more closely at the price of more tets.
+    material_source : {"surfaces", "labels"}
+        Tissue fractions per tet from the nested surfaces (winding numbers) or the label volume.
+    mechanics : str or None
+        A mechanics TOML overriding ``phantomgen/data/mechanics.toml``.
+    steps : int
+        Initial load steps of the Newton solver (adaptive afterwards).
+    max_steps : int
+        Most load-step attempts (accepted + cut back) before the solve gives up.
+    tol : float
+        Force tolerance of the Newton solver (relative).
+    linear : str
+        Linear solver of ``fem`` ("auto" picks PARDISO when installed).
+    force_tol : float
+        Relative tolerance on the plate force in force mode.
+    carry_grid_mm : float
+        Knot spacing of the smoothed displacement that carries the fine surfaces, mm
+        (:func:`carry_surfaces`).
+    """
+
+    thickness_mm: float | None = None
+    force_n: float | None = None
+    view: str = "cc"
+    mlo_angle_deg: float = 45.0
+    chest_wall: str = "sliding"
+    gravity: bool = False
+    mesher: str = "tetgen"
+    target_tets: int = 20000
+    surface_edge_mm: float | None = None
+    material_source: str = "surfaces"
+    mechanics: str | None = None
+    steps: int = 10
+    max_steps: int = 200
+    tol: float = 1e-8
+    linear: str = "auto"
+    force_tol: float = 0.01
+    carry_grid_mm: float = CARRY_GRID_MM
+
+    def __post_init__(self):
+        if (self.thickness_mm is None) == (self.force_n is None):
+            raise CompressionError("give exactly one of a target thickness (mm) or force (N)")
+        for name in ("thickness_mm", "force_n"):
+            v = getattr(self, name)
+            if v is not None and not (np.isfinite(v) and v > 0):
+                raise CompressionError(f"{name} must be a positive number, got {v!r}")
+        if self.chest_wall not in ("sliding", "fixed"):
+            raise CompressionError(
+                f"chest_wall must be 'sliding' or 'fixed', got {self.chest_wall!r}"
+            )
+        if not (np.isfinite(self.carry_grid_mm) and 0.1 <= self.carry_grid_mm <= 5.0):
+            raise CompressionError(
+                f"carry_grid_mm must be between 0.1 and 5 mm, got {self.carry_grid_mm!r}"
+            )
+        if self.material_source not in ("surfaces", "labels"):
+            raise CompressionError(
+                f"material_source must be 'surfaces' or 'labels', got {self.material_source!r}"
+            )
+
+
+@dataclass(frozen=True)
+class FECompressionResult:
+    """Everything one FE compression produced.
+
+    Attributes
+    ----------
+    phantom : SurfacePhantom
+        Every surface moved by the FE displacement.
+    record : dict
+        Contents of ``compression.json``.
+    mesh : fem.TetMesh
+        The tet mesh (reference configuration; ``material`` is the mixed-material id).
+    result : fem.Result
+        The converged FE solution.
+    tissue_fractions : (m, 3) float
+        Adipose, glandular and skin volume fraction per tet.
+    """
+
+    phantom: SurfacePhantom
+    record: dict
+    mesh: object
+    result: object
+    tissue_fractions: np.ndarray
+
+
+def _frame_vectors(view: str, angle: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    fr = paddle_frame(view, angle)
+    return np.asarray(fr.axis), np.asarray(fr.nipple), np.asarray(fr.transverse)
+
+
+def check_thickness(outer_vertices: np.ndarray, thickness_mm: float, axis: np.ndarray) -> float:
+    """The breast's extent (mm) along ``axis``; raises for a thickness it cannot reach."""
+    za = np.asarray(outer_vertices) @ axis
+    height = float(za.max() - za.min())
+    if thickness_mm >= height:
+        raise CompressionError(
+            f"the breast is only {height:.1f} mm thick along the compression axis; a compressed "
+            f"thickness of {thickness_mm:.1f} mm cannot be reached by compression (choose a "
+            f"thickness below {height:.1f} mm)"
+        )
+    if thickness_mm < MIN_RATIO * height:
+        raise CompressionError(
+            f"a thickness of {thickness_mm:.1f} mm is {thickness_mm / height:.0%} of the "
+            f"breast's {height:.1f} mm: the FE model accepts compression to at least "
+            f"{MIN_RATIO:.0%} ({MIN_RATIO * height:.1f} mm); choose a larger thickness"
+        )
+    return height
+
+
+def chest_wall_nodes(nodes: np.ndarray, tol_mm: float) -> np.ndarray:
+    """Indices of the nodes on the chest-wall plane x = 0 (within ``tol_mm``)."""
+    x = nodes[:, 0]
+    if x.min() < -tol_mm or x.min() > tol_mm:
+        raise CompressionError(
+            f"the breast mesh has no chest-wall face at x = 0 (its smallest x is {x.min():.2f} "
+            "mm): phantoms must have their chest wall in the plane x = 0"
+        )
+    ids = np.flatnonzero(x <= tol_mm)
+    if len(ids) < 3:
+        raise CompressionError("the chest-wall face x = 0 has fewer than 3 mesh nodes")
+    return ids
+
+
+def element_materials(phantom: SurfacePhantom, tet: TetResult, options: FEOptions):
+    """Per-tet tissue fractions and the ``fem`` material table.
+
+    Returns
+    -------
+    ids : (m,) int64
+    materials : dict of int to fem.NeoHookean
+    base : (m, 3) float
+        Adipose, glandular, skin fraction per tet.
+    mech : Mechanics
+    """
+    mech = load_mechanics(options.mechanics)
+    if options.material_source == "labels":
+        if phantom.label_volume is None:
+            raise CompressionError(
+                "material_source='labels' needs a phantom with a label volume; this one has "
+                "none (use material_source='surfaces')"
+            )
+        frac, names = material_fractions_from_labels(
+            phantom.label_volume, tet.nodes, tet.tets, mech.samples
+        )
+    else:
+        frac, names = material_fractions_from_surfaces(phantom, tet.nodes, tet.tets, mech.samples)
+    base = base_fractions(frac, names, mech)
+    mod = mixed_moduli(base, mech)
+    ids, table = material_ids(mod)
+    materials = {
+        int(k): fem.NeoHookean(mu, kappa, form=mech.form, density_kg_m3=rho)
+        for k, (mu, kappa, rho) in enumerate(table)
+    }
+    return ids, materials, base, mech
+
+
+def _problem(mesh, materials, options, axis, transverse, travel_each, za):
+    """The boundary-value problem: chest wall, plates closing by ``travel_each`` each."""
+    h = float(np.median(mesh.edge_length))
+    chest = chest_wall_nodes(mesh.nodes, 0.02 * h)
+    planes = [
+        fem.RigidPlane(axis * za[0], axis, travel=axis * travel_each, name="support"),
+        fem.RigidPlane(axis * za[1], -axis, travel=-axis * travel_each, name="paddle"),
+    ]
+    kw = {}
+    if options.chest_wall == "fixed":
+        kw["fixed"] = chest
+    else:
+        # the wall's mid-line (the nodes within half an edge of the face's centre along the
+        # transverse axis) also holds its transverse position: frictionless plates and a
+        # sliding wall leave the transverse translation and the rotation about the nipple
+        # axis free, and by symmetry the mid-line barely moves sideways anyway
+        bt = mesh.nodes[chest] @ transverse
+        mid = chest[np.abs(bt - 0.5 * (bt.min() + bt.max())) <= 0.5 * h]
+        if len(mid) < 2:
+            mid = chest[np.argsort(np.abs(bt - 0.5 * (bt.min() + bt.max())))[:2]]
+        kw["rollers"] = [(chest, (1.0, 0.0, 0.0)), (mid, tuple(transverse))]
+    if options.gravity:
+        kw["gravity"] = (-G_MS2, 0.0, -G_MS2)
+    try:
+        return fem.Problem(mesh, materials, planes=planes, **kw), chest
+    except fem.FEMError as exc:
+        raise CompressionError(
+            f"FE set-up: {exc}"
+            + (
+                " (with chest_wall='fixed' the whole chest-wall face must fit between the "
+                "plates; use the default chest_wall='sliding')"
+                if options.chest_wall == "fixed"
+                else ""
+            )
+        ) from exc
+
+
+def _solve(problem, options, progress, checkpoint, stop=None):
+    try:
+        return fem.solve(
+            problem,
+            steps=options.steps,
+            max_steps=options.max_steps,
+            tol=options.tol,
+            linear=options.linear,
+            progress=progress,
+            checkpoint=checkpoint,
+            stop=stop,
+        )
+    except fem.FEMError as exc:
+        raise CompressionError(
+            f"the FE compression did not converge: {exc}. Try more initial steps "
+            "(--steps), a coarser or better mesh (--target-tets, --mesher ftetwild) or a "
+            "smaller compression"
+        ) from exc
+
+
+def _curve(history, height) -> dict:
+    """Force–thickness points of the converged steps (paddle force, plate separation)."""
+    ok = [h for h in history if h.get("status") == "converged"]
+    th = [height - sum(h["plane_offsets"]) for h in ok]
+    return {
+        "thickness_mm": [float(t) for t in th],
+        "paddle_force_N": [float(h["plane_forces"][1]) for h in ok],
+        "support_force_N": [float(h["plane_forces"][0]) for h in ok],
+    }
+
+
+def principal_stretches(nodes: np.ndarray, tets: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """(m, 3) principal stretches (ascending) of every tet's deformation gradient."""
+    X = nodes[tets]
+    x = X + u[tets]
+    dm = (X[:, 1:] - X[:, :1]).transpose(0, 2, 1)
+    ds = (x[:, 1:] - x[:, :1]).transpose(0, 2, 1)
+    F = ds @ np.linalg.inv(dm)
+    return np.sqrt(np.clip(np.linalg.eigvalsh(np.einsum("mki,mkj->mij", F, F)), 0, None))
+
+
+def _penetration_field(uv: np.ndarray, pen: np.ndarray, cell_mm: float, reach_mm: float):
+    """Smooth in-plane field δ(u, v) >= the penetration of nearby points (mm).
+
+    Per ``cell_mm`` cell the largest penetration, spread by a maximum filter over
+    ``reach_mm`` and smoothed by a Gaussian of a third of that, then bilinear interpolation.
+    """
+    from scipy import ndimage
+
+    lo = uv.min(axis=0) - 2 * reach_mm
+    ij = np.floor((uv - lo) / cell_mm).astype(np.int64)
+    shape = tuple(ij.max(axis=0) + int(np.ceil(2 * reach_mm / cell_mm)) + 2)
+    grid = np.zeros(shape)
+    np.maximum.at(grid, (ij[:, 0], ij[:, 1]), pen)
+    size = 2 * int(np.ceil(reach_mm / cell_mm)) + 1
+    grid = ndimage.maximum_filter(grid, size=size)
+    grid = ndimage.gaussian_filter(grid, sigma=reach_mm / (3 * cell_mm))
+
+    def field(q: np.ndarray) -> np.ndarray:
+        c = ((q - lo) / cell_mm - 0.5).T
+        return ndimage.map_coordinates(grid, c, order=1, mode="nearest")
+
+    return field
+
+
+def squeeze_to_plates(pts, planes_final, thickness_mm: float, band_mm: float = 3.0):
+    """Bring points beyond a rigid plate back between the plates, monotonically.
+
+    The fine outer surface pokes out of the coarsened tet mesh (by up to a few mm where a
+    coarse chord cuts the chest-wall rim), so after carrying some of it lies beyond a plate.
+    Along each plate's normal, in every column, the signed distance g (inwards) in
+    [−δ, b] is mapped linearly onto [0, b], where δ(u, v) is a smooth in-plane field at
+    least the local penetration and b = max(``band_mm``, 4 δ) (at most a quarter of the
+    thickness); beyond b nothing moves.  The map is continuous and monotone along the
+    normal, so surfaces keep their order and nesting — a projection onto the plate would
+    make the skin and the tissue under it coincide — and tissue is moved only where it
+    actually pokes out.
+
+    Returns
+    -------
+    points : (p, 3) float mm
+    info : dict
+        Points moved, largest penetration per plate (mm).
+    """
+    pts = np.array(pts, float)
+    info = {"points_moved": 0, "max_penetration_mm": []}
+    for point, normal in planes_final:
+        normal = np.asarray(normal, float)
+        g = (pts - point) @ normal
+        pen = np.maximum(-g, 0.0)
+        info["max_penetration_mm"].append(float(pen.max()))
+        if not (pen > 0).any():
+            continue
+        e1 = np.cross(normal, [1.0, 0.0, 0.0])
+        if np.linalg.norm(e1) < 1e-6:
+            e1 = np.cross(normal, [0.0, 1.0, 0.0])
+        e1 /= np.linalg.norm(e1)
+        e2 = np.cross(normal, e1)
+        uv = np.stack([pts @ e1, pts @ e2], axis=1)
+        out = pen > 0
+        field = _penetration_field(uv[out], pen[out], cell_mm=0.5, reach_mm=2.0)
+        near = g < 0.25 * thickness_mm
+        delta = np.zeros(len(pts))
+        delta[near] = np.maximum(field(uv[near]), pen[near])
+        b = np.minimum(np.maximum(band_mm, 4.0 * delta), 0.25 * thickness_mm)
+        sel = near & (delta > 0) & (g < b)
+        g_new = b[sel] * (g[sel] + delta[sel]) / (b[sel] + delta[sel])
+        pts[sel] += (g_new - g[sel])[:, None] * normal
+        info["points_moved"] += int(sel.sum())
+    return pts, info
+
+
+def boundary_faces(tets: np.ndarray) -> np.ndarray:
+    """(f, 3) int64: the faces of a tet mesh that belong to one tet only."""
+    t = np.asarray(tets, np.int64)
+    f = np.concatenate([t[:, [1, 2, 3]], t[:, [0, 3, 2]], t[:, [0, 1, 3]], t[:, [0, 2, 1]]])
+    _, idx, cnt = np.unique(np.sort(f, axis=1), axis=0, return_index=True, return_counts=True)
+    return f[np.sort(idx[cnt == 1])]
+
+
+def nodal_gradients(nodes: np.ndarray, tets: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """(n, 3, 3) displacement gradient ∂u_i/∂X_j per node: the volume-weighted mean of its tets'.
+
+    Continuous across tets where the piecewise-constant tet gradient jumps, and exact for an
+    affine field (every tet has the same gradient).
+    """
+    X = nodes[tets]
+    dm = (X[:, 1:] - X[:, :1]).transpose(0, 2, 1)
+    du = (u[tets][:, 1:] - u[tets][:, :1]).transpose(0, 2, 1)
+    grad = du @ np.linalg.inv(dm)
+    vol = np.abs(np.linalg.det(dm)) / 6.0
+    acc = np.zeros((len(nodes), 9))
+    wsum = np.zeros(len(nodes))
+    for k in range(4):  # the four corners of every tet at once
+        np.add.at(acc, tets[:, k], vol[:, None] * grad.reshape(-1, 9))
+        np.add.at(wsum, tets[:, k], vol)
+    return (acc / np.maximum(wsum, np.finfo(float).tiny)[:, None]).reshape(-1, 3, 3)
+
+
+def extend_displacement(nodes, tets, u, points, location=None):
+    """The FE displacement at points inside the mesh, continued smoothly outside it.
+
+    Inside the undeformed mesh: barycentric interpolation of ``u`` in the containing tet (the
+    FE field itself).  Outside: first order from the closest point p on the mesh boundary,
+    ``u(p) + G(p) (x − p)``, with G the nodal-mean gradient (:func:`nodal_gradients`)
+    interpolated on the boundary face.  Both p and G(p) vary continuously, so the extension
+    does not tear where the nearest tet changes (the affine map of the nearest tet does), and
+    an affine field is reproduced exactly inside and out.
+
+    Returns
+    -------
+    u_points : (p, 3) float64 mm
+    location : phantomgen.compress.carry.PointLocation
+    """
+    import trimesh
+
+    moved, loc = carry_points(nodes, tets, u, points, location=location)
+    disp = moved - points
+    out = np.flatnonzero(~np.asarray(loc.inside))
+    if out.size:
+        faces = boundary_faces(tets)
+        surf = trimesh.Trimesh(nodes, faces, process=False)
+        closest, _, tri = trimesh.proximity.closest_point(surf, points[out])
+        bary = trimesh.triangles.points_to_barycentric(nodes[faces[tri]], closest)
+        grad = nodal_gradients(nodes, tets, u)
+        g = np.einsum("pk,pkij->pij", bary, grad[faces[tri]])
+        disp[out] = np.einsum("pk,pkd->pd", bary, u[faces[tri]]) + np.einsum(
+            "pij,pj->pi", g, points[out] - closest
+        )
+    return disp, loc
+
+
+@dataclass(frozen=True)
+class SmoothDisplacement:
+    """A cubic B-spline displacement field on a regular grid (callable: points → (p, 3) mm).
+
+    Attributes
+    ----------
+    origin : (3,) float mm
+        Position of coefficient (0, 0, 0).
+    grid_mm : float
+        Knot spacing, mm.
+    coefficients : (nx, ny, nz, 3) float mm
+        B-spline coefficients: samples of the displacement at the knots near the points the
+        field was built for, 0 elsewhere.
+    filled : (nx, ny, nz) bool
+        Which coefficients are samples; a point whose spline uses another is refused.
+    """
+
+    origin: np.ndarray
+    grid_mm: float
+    coefficients: np.ndarray
+    filled: np.ndarray
+
+    def __call__(self, points: np.ndarray) -> np.ndarray:
+        from scipy import ndimage
+
+        coords = ((np.asarray(points, float) - self.origin) / self.grid_mm).T
+        missing = ndimage.map_coordinates(
+            (~self.filled).astype(float), coords, order=3, prefilter=False
+        )
+        if (missing > 1e-12).any():
+            raise ValueError(
+                f"{int((missing > 1e-12).sum())} points lie outside the band the displacement "
+                "field was sampled on; build it for points that include them"
+            )
+        return np.stack(
+            [
+                ndimage.map_coordinates(self.coefficients[..., k], coords, order=3, prefilter=False)
+                for k in range(3)  # the three displacement components
+            ],
+            axis=1,
+        )
+
+
+def triangle_samples(vertices: np.ndarray, faces: np.ndarray, spacing_mm: float) -> np.ndarray:
+    """(s, 3) points on every triangle no farther than ``spacing_mm`` apart (a barycentric
+    lattice of order ⌈longest edge / spacing⌉ per triangle; vertices included)."""
+    v = np.asarray(vertices, float)
+    tri = v[np.asarray(faces, np.int64)]
+    longest = np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2).max(axis=1)
+    order = np.maximum(np.ceil(longest / spacing_mm).astype(np.int64), 1)
+    out = [v]
+    for k in np.unique(order[order > 1]):  # one lattice per distinct order (a handful)
+        i, j = np.meshgrid(np.arange(k + 1), np.arange(k + 1), indexing="ij")
+        keep = i + j <= k
+        bary = np.stack([i[keep], j[keep], k - i[keep] - j[keep]], axis=1) / k
+        out.append(np.einsum("sk,tkd->tsd", bary, tri[order == k]).reshape(-1, 3))
+    return np.concatenate(out)
+
+
+def smooth_displacement(nodes, tets, u, points, grid_mm: float = CARRY_GRID_MM, cover=None):
+    """The FE displacement as a C² field around the given points.
+
+    The FE field is piecewise linear: its gradient jumps across every tet face.  A fine
+    triangle spanning such a kink is straightened when only its vertices move, by about
+    (gradient jump) × (edge) / 4 — a few hundredths of a millimetre, as much as the
+    0.04 mm by which the surface builder separates a nested surface from the parent it
+    shares a boundary with, so those sheets crossed.  Here the displacement is sampled
+    (:func:`extend_displacement`) on a regular grid of ``grid_mm`` spacing around the points
+    and used as the coefficients of a cubic B-spline (no prefilter): a C² field that spreads
+    each kink over about ±2 cells and reproduces an affine displacement exactly.
+
+    Parameters
+    ----------
+    nodes : (n, 3) float mm
+    tets : (m, 4) int
+    u : (n, 3) float mm
+        Nodal displacement.
+    points : (p, 3) float mm
+        Undeformed points the field is for (all surfaces stacked); it also holds at points
+        between them (edge midpoints), and refuses points outside its band.
+    grid_mm : float
+        B-spline knot spacing, mm.
+    cover : (q, 3) float mm, optional
+        More points where the field must hold (e.g. :func:`triangle_samples` of the surfaces,
+        so that it holds on every triangle, not only at the vertices).
+
+    Returns
+    -------
+    field : SmoothDisplacement
+    info : dict
+        Grid samples, points outside the mesh and their largest distance to it (mm), and the
+        largest and RMS difference between the smoothed and the FE displacement at the
+        points (mm).
+    """
+    from scipy import ndimage
+
+    points = np.asarray(points, float)
+    seeds = points if cover is None else np.concatenate([points, np.asarray(cover, float)])
+    lo = seeds.min(axis=0) - 4 * grid_mm
+    cell = np.floor((seeds - lo) / grid_mm).astype(np.int64)
+    shape = tuple(cell.max(axis=0) + 5)
+    # the cubic spline at a point uses coefficients cell−1 … cell+2 along each axis; a point
+    # within one cell of a seed (any point of a triangle, with ``cover``) may sit in the next
+    # cell: three layers around the seeds' cells
+    filled = np.zeros(shape, bool)
+    filled[cell[:, 0], cell[:, 1], cell[:, 2]] = True
+    filled = ndimage.binary_dilation(filled, np.ones((3, 3, 3), bool), iterations=3)
+    knots = np.argwhere(filled)
+    samples, _ = extend_displacement(nodes, tets, u, lo + knots * grid_mm)
+    coef = np.zeros(shape + (3,))
+    coef[tuple(knots.T)] = samples
+    field = SmoothDisplacement(lo, float(grid_mm), coef, filled)
+    fe_disp, loc = extend_displacement(nodes, tets, u, points)
+    dev = np.linalg.norm(field(points) - fe_disp, axis=1) if len(points) else np.zeros(1)
+    info = {
+        "points": int(len(points)),
+        "grid_mm": float(grid_mm),
+        "grid_samples": int(len(knots)),
+        "outside_mesh": int(loc.n_outside),
+        "max_outside_distance_mm": float(loc.distance_mm.max()) if len(points) else 0.0,
+        "smoothing_max_mm": float(dev.max()),
+        "smoothing_rms_mm": float(np.sqrt(np.mean(dev**2))),
+    }
+    return field, info
+
+
+def carry_surfaces(nodes, tets, u, points, grid_mm: float = CARRY_GRID_MM):
+    """Move points by the smoothed FE displacement (:func:`smooth_displacement`).
+
+    Returns
+    -------
+    moved : (p, 3) float64 mm
+    info : dict
+        As :func:`smooth_displacement`.
+    """
+    field, info = smooth_displacement(nodes, tets, u, points, grid_mm)
+    return np.asarray(points, float) + field(points), info
+
+
+def _smoothstep(s: np.ndarray) -> np.ndarray:
+    s = np.clip(s, 0.0, 1.0)
+    return s * s * (3.0 - 2.0 * s)
+
+
+def _crossing_points(vertices, faces, references, parents) -> np.ndarray:
+    """(k, 3) reference centroids of the faces that cross their own surface or its parent."""
+    from phantomgen.core.meshcheck import self_intersecting_pairs, surfaces_intersect
+
+    out = []
+    for i, (v, f, ref) in enumerate(zip(vertices, faces, references, strict=True)):
+        bad = [self_intersecting_pairs(v, f).ravel()]
+        p = parents[i]
+        if p is not None:
+            cross = surfaces_intersect(v, f, vertices[p], faces[p])
+            bad.append(cross[:, 0])
+            out.append(references[p][faces[p][np.unique(cross[:, 1])]].mean(axis=1))
+        out.append(ref[f[np.unique(np.concatenate(bad))]].mean(axis=1))
+    return np.concatenate(out)
+
+
+def untangle(
+    vertices,
+    faces,
+    references,
+    parents,
+    core_mm: float = 1.0,
+    taper_mm: float = 3.0,
+    max_rounds: int = 6,
+    constrain=None,
+):
+    """Make carried surfaces that cross themselves or their parent valid again.
+
+    Two sheets a few thousandths of a millimetre apart (a near-pinch of a marching-cubes
+    surface, a child hugging its parent) can cross after carrying although the smoothed field
+    keeps them apart: only the vertices follow it exactly.  An *affine* map cannot make
+    disjoint surfaces cross, so around every cluster of crossing faces the carried positions
+    of every surface are replaced by the least-squares affine map of that neighbourhood
+    (reference → carried): fully within ``core_mm`` of a crossing (reference frame), blended
+    back with a smoothstep to the carried positions at ``taper_mm``.  Rounds repeat with the
+    radii grown 1.5× where crossings are left.
+
+    Parameters
+    ----------
+    vertices, references : sequence of (n_i, 3) float mm
+        Carried and undeformed vertices of each surface.
+    faces : sequence of (m_i, 3) int
+    parents : sequence of int or None
+        Index of each surface's parent in the same sequences.
+    core_mm, taper_mm : float
+        Radii of the affine core and of the blend.
+    max_rounds : int
+    constrain : callable, optional
+        ``constrain((p, 3) all vertices) -> (p, 3)``, applied after each round's patches and
+        before the check (the squeeze back between the plates).
+
+    Returns
+    -------
+    vertices : list of (n_i, 3) float64 mm
+    report : dict
+        Rounds, clusters patched, vertices moved, largest change (mm), crossing faces left
+        (0 on success).
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    v = [np.array(x, float) for x in vertices]
+    refs = [np.asarray(r, float) for r in references]
+    sizes = np.cumsum([0] + [len(r) for r in refs])
+    ref_all = np.concatenate(refs)
+    rounds, clusters = 0, 0
+    bad = _crossing_points(v, faces, refs, parents)
+    while len(bad) and rounds < max_rounds:
+        grow = 1.5**rounds
+        core, taper = core_mm * grow, taper_mm * grow
+        rounds += 1
+        pairs = cKDTree(bad).query_pairs(2.0 * core, output_type="ndarray")
+        graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), (len(bad),) * 2)
+        n_lab, label = connected_components(graph, directed=False)
+        dist, nearest = cKDTree(bad).query(ref_all, distance_upper_bound=taper)
+        near = np.flatnonzero(np.isfinite(dist))
+        v_all = np.concatenate(v)
+        group = label[nearest[near]]
+        order = np.argsort(group, kind="stable")
+        starts = np.searchsorted(group[order], np.arange(n_lab + 1))
+        for c in range(n_lab):  # one affine fit per cluster (a handful)
+            idx = near[order[starts[c] : starts[c + 1]]]
+            if len(idx) < 4:
+                continue
+            x = np.c_[ref_all[idx], np.ones(len(idx))]
+            coef, *_ = np.linalg.lstsq(x, v_all[idx], rcond=None)
+            w = _smoothstep((taper - dist[idx]) / (taper - core))
+            v_all[idx] += w[:, None] * (x @ coef - v_all[idx])
+            clusters += 1
+        if constrain is not None:
+            v_all = constrain(v_all)
+        v = [v_all[sizes[i] : sizes[i + 1]] for i in range(len(refs))]
+        bad = _crossing_points(v, faces, refs, parents)
+    change = np.linalg.norm(np.concatenate(v) - np.concatenate(vertices), axis=1)
+    return v, {
+        "rounds": rounds,
+        "clusters_patched": clusters,
+        "vertices_moved": int((change > 0).sum()),
+        "max_change_mm": float(change.max()) if len(change) else 0.0,
+        "crossing_faces_left": int(len(bad)),
+    }
+
+
+def compress_fe(
+    phantom: SurfacePhantom,
+    options: FEOptions,
+    progress=None,
+    checkpoint: str | Path | None = None,
+) -> FECompressionResult:
+    """Compress a phantom between rigid paddles with the tissue-specific FE model.
+
+    Parameters
+    ----------
+    phantom : SurfacePhantom
+        Uncompressed phantom (not modified); chest wall on x = 0.
+    options : FEOptions
+    progress : callable(stage: str, info: dict), optional
+        Called at each stage and after each FE load step.
+    checkpoint : path, optional
+        Where the last converged FE state is saved if the solve fails.
+
+    Returns
+    -------
+    FECompressionResult
+
+    Raises
+    ------
+    CompressionError
+        A thickness the breast cannot reach, a mesh or set-up problem, or an unconverged
+        solve (the message names the saved state).
+    """
+    report = progress or (lambda stage, info: None)
+    times: dict[str, float] = {}
+    t_all = time.perf_counter()
+    axis, nipple, transverse = _frame_vectors(options.view, options.mlo_angle_deg)
+    outer = phantom.outer
+    height_fine = float(np.ptp(outer.vertices @ axis))
+    if options.thickness_mm is not None:
+        check_thickness(outer.vertices, options.thickness_mm, axis)
+
+    t0 = time.perf_counter()
+    report("mesh", {})
+    try:
+        tet = tetrahedralize(
+            outer.vertices,
+            outer.faces,
+            method=options.mesher,
+            target_tets=options.target_tets,
+            surface_edge_mm=options.surface_edge_mm,
+        )
+    except TetMeshError as exc:
+        raise CompressionError(f"cannot mesh the outer surface {outer.name!r}: {exc}") from exc
+    times["mesh_s"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    report("materials", {})
+    try:
+        ids, materials, base, mech = element_materials(phantom, tet, options)
+    except MechanicsError as exc:
+        raise CompressionError(str(exc)) from exc
+    mesh = fem.TetMesh(tet.nodes, tet.tets, ids)
+    times["materials_s"] = time.perf_counter() - t0
+
+    za_nodes = mesh.nodes @ axis
+    za = (float(za_nodes.min()), float(za_nodes.max()))
+    height = za[1] - za[0]  # of the tet mesh (the plates start touching it)
+
+    t0 = time.perf_counter()
+
+    def step_report(entry):
+        report("solve", entry)
+
+    solves = []
+    if options.thickness_mm is not None:
+        target_t = float(options.thickness_mm)
+        problem, chest = _problem(
+            mesh, materials, options, axis, transverse, 0.5 * (height - target_t), za
+        )
+        res = _solve(problem, options, step_report, checkpoint)
+        solves.append({"target_thickness_mm": target_t, "load_reached": res.load})
+    else:
+        res, target_t, chest = _force_control(
+            mesh,
+            materials,
+            options,
+            axis,
+            transverse,
+            za,
+            height,
+            step_report,
+            checkpoint,
+            solves,
+        )
+    times["solve_s"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    report("carry", {})
+    u = np.asarray(res.displacement)
+    pts = np.concatenate([s.vertices for s in phantom.surfaces])
+    cover = np.concatenate(
+        [triangle_samples(s.vertices, s.faces, options.carry_grid_mm) for s in phantom.surfaces]
+    )
+    field, carry_info = smooth_displacement(
+        mesh.nodes, mesh.tets, u, pts, options.carry_grid_mm, cover
+    )
+    # each surface is refined where the field bends over a triangle, so that its flat image
+    # stays within CARRY_TOL_MM of the field's: the first vertices are the original ones
+    refined = [
+        refine_to_map(s.vertices, s.faces, lambda p: p + field(p), CARRY_TOL_MM)
+        for s in phantom.surfaces
+    ]
+    carry_info["refined"] = {s.name: r[3] for s, r in zip(phantom.surfaces, refined, strict=True)}
+    references = [r[0] for r in refined]
+    faces = [r[1] for r in refined]
+    mid = 0.5 * (za[0] + za[1])
+    planes_final = [
+        (axis * (mid - 0.5 * target_t), axis),
+        (axis * (mid + 0.5 * target_t), -axis),
+    ]
+    moved, squeeze = squeeze_to_plates(
+        np.concatenate([r[2] for r in refined]), planes_final, target_t
+    )
+    splits = np.cumsum([len(r) for r in references])[:-1]
+    moved_by_surface = np.split(moved, splits)
+    times["carry_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    report("untangle", {})
+    names = [s.name for s in phantom.surfaces]
+    parents = [names.index(s.parent) if s.parent in names else None for s in phantom.surfaces]
+    # each round's patches move a few vertices a little: the monotone squeeze keeps them
+    # between the plates (it moves nothing when nothing pokes out)
+    untangled, repairs = untangle(
+        moved_by_surface,
+        faces,
+        references,
+        parents,
+        constrain=lambda v: squeeze_to_plates(v, planes_final, target_t)[0],
+    )
+    if repairs["crossing_faces_left"]:
+        bad = repairs["crossing_faces_left"]
+        raise CompressionError(
+            f"{bad} faces of the carried surfaces still cross their own surface or its parent "
+            f"after {repairs['rounds']} rounds of local affine patches; use a finer tet mesh "
+            "(--target-tets) so the displacement varies less per tet"
+        )
+    surfaces = tuple(
+        Surface(s.name, v, f, s.material, s.parent)
+        for s, v, f in zip(phantom.surfaces, untangled, faces, strict=True)
+    )
+    times["untangle_s"] = time.perf_counter() - t0
+
+    record = _record(
+        phantom,
+        surfaces,
+        mesh,
+        res,
+        tet,
+        base,
+        mech,
+        options,
+        axis,
+        nipple,
+        transverse,
+        target_t,
+        height,
+        height_fine,
+        za,
+        chest,
+        carry_info,
+        squeeze,
+        repairs,
+        solves,
+    )
+    times["total_s"] = time.perf_counter() - t_all
+    record["timing_s"] = times
+    record["wall_time_s"] = times["total_s"]
+    provenance = dict(phantom.provenance)
+    provenance["compression"] = {
+        "model": "fe",
+        "view": options.view.lower(),
+        "target_thickness_mm": options.thickness_mm,
+        "target_force_N": options.force_n,
+    }
+    return FECompressionResult(SurfacePhantom(surfaces, None, provenance), record, mesh, res, base)
+
+
+def _force_control(
+    mesh, materials, options, axis, transverse, za, height, report, checkpoint, solves
+):
+    """Plate separation at which the paddle force reaches ``options.force_n``.
+
+    One solve closes the plates towards the smallest accepted thickness and stops at the first
+    load step past the force; the thickness is then interpolated on the force–thickness curve
+    and solved for exactly, with secant corrections until the force is within ``force_tol``.
+    """
+    target_f = float(options.force_n)
+    t_min = MIN_RATIO * height
+    problem, chest = _problem(
+        mesh, materials, options, axis, transverse, 0.5 * (height - t_min), za
+    )
+    res = _solve(
+        problem, options, report, checkpoint, stop=lambda e: e["plane_forces"][1] >= target_f
+    )
+    curve = _curve(res.history, height)
+    solves.append({"bracket": True, "load_reached": res.load, "curve": curve})
+    f_end = curve["paddle_force_N"][-1] if curve["paddle_force_N"] else 0.0
+    if f_end < target_f:
+        raise CompressionError(
+            f"a plate force of {target_f:.1f} N is not reached before the breast is compressed "
+            f"to {MIN_RATIO:.0%} of its thickness ({t_min:.1f} mm, force {f_end:.1f} N); "
+            "choose a smaller force or stiffer tissues"
+        )
+    th = np.array([height] + curve["thickness_mm"])
+    fo = np.array([0.0] + curve["paddle_force_N"])
+    order = np.argsort(fo)
+    t_guess = float(np.interp(target_f, fo[order], th[order]))
+    pts = [(th[-1], fo[-1])]
+    for _ in range(4):
+        problem, chest = _problem(
+            mesh, materials, options, axis, transverse, 0.5 * (height - t_guess), za
+        )
+        res = _solve(problem, options, report, checkpoint)
+        f = float(res.plane_forces[1] @ -axis)
+        solves.append({"target_thickness_mm": t_guess, "paddle_force_N": f})
+        if abs(f - target_f) <= options.force_tol * target_f:
+            break
+        # secant on the two closest points of the force–thickness relation
+        (t1, f1) = min(pts, key=lambda p: abs(p[1] - target_f))
+        t_new = t_guess + (target_f - f) * (t1 - t_guess) / (f1 - f) if f1 != f else t_guess
+        pts.append((t_guess, f))
+        t_guess = float(np.clip(t_new, t_min, height * 0.999))
+    else:
+        raise CompressionError(
+            f"force control did not reach {target_f:.1f} N within {options.force_tol:.0%} "
+            f"(last {f:.1f} N at {t_guess:.2f} mm)"
+        )
+    return res, t_guess, chest
+
+
+def _record(
+    phantom,
+    surfaces,
+    mesh,
+    res,
+    tet,
+    base,
+    mech,
+    options,
+    axis,
+    nipple,
+    transverse,
+    target_t,
+    height,
+    height_fine,
+    za,
+    chest,
+    carry_info,
+    squeeze,
+    repairs,
+    solves,
+) -> dict:
+    u = np.asarray(res.displacement)
+    x = mesh.nodes + u
+    vol0 = fem.mesh.signed_volumes(mesh.nodes, mesh.tets)
+    vol1 = fem.mesh.signed_volumes(x, mesh.tets)
+    J = vol1 / vol0
+    lam = principal_stretches(mesh.nodes, mesh.tets, u)
+    paddle_f = float(np.asarray(res.plane_forces[1]) @ -axis)
+    support_f = float(np.asarray(res.plane_forces[0]) @ axis)
+    area = [float(a) for a in res.contact_area_mm2]
+    press = np.asarray(res.contact_pressure_kpa)
+    za_fine = surfaces[0].vertices @ axis
+    volumes = volume_changes(phantom.surfaces, surfaces)
+    dominant = np.argmax(base, axis=1)
+    newton = [
+        {
+            k: h.get(k)
+            for k in ("load", "dload", "iterations", "status", "time_s", "plane_forces")
+            if k in h
+        }
+        for h in res.history
+    ]
+    return {
+        "model": "fe",
+        "reference": "docs/compression.md (FE model); fem/ (solver); docs/fem.md",
+        "view": options.view.lower(),
+        "mlo_angle_deg": options.mlo_angle_deg if options.view.lower() == "mlo" else None,
+        "options": asdict(options),
+        "target_thickness_mm": options.thickness_mm,
+        "target_force_N": options.force_n,
+        "thickness_reached_mm": float(np.ptp(za_fine)),
+        "plate_separation_mm": float(target_t),
+        "uncompressed_thickness_mm": height_fine,
+        "mesh_uncompressed_thickness_mm": height,
+        "compression_ratio": float(target_t / height),
+        "plate_force_N": paddle_f,
+        "support_force_N": support_f,
+        "contact_area_mm2": {"support": area[0], "paddle": area[1]},
+        "mean_contact_pressure_kpa": 1000.0 * paddle_f / area[1] if area[1] > 0 else 0.0,
+        "peak_contact_pressure_kpa": float(press.max()) if press.size else 0.0,
+        "clinical_reference": CLINICAL,
+        "mesh_volume_change": float(vol1.sum() / vol0.sum() - 1.0),
+        "volumes": volumes,
+        "max_abs_relative_volume_change": max(abs(v["relative_change"]) for v in volumes),
+        "min_J": float(J.min()),
+        "max_J": float(J.max()),
+        "inverted_elements": int((J <= 0).sum()),
+        "max_principal_stretch": float(lam[:, 2].max()),
+        "min_principal_stretch": float(lam[:, 0].min()),
+        "mesh": {
+            "mesher": tet.method,
+            "n_nodes": int(mesh.n_nodes),
+            "n_tets": int(len(mesh.tets)),
+            "chest_wall_nodes": int(len(chest)),
+            "quality": tet.quality,
+            "parameters": tet.parameters,
+            "wall_time_s": tet.wall_time_s,
+        },
+        "materials": {
+            "table": mech.to_dict(),
+            "source": options.material_source,
+            "n_material_ids": int(len(set(np.asarray(mesh.material).tolist()))),
+            "mean_fractions": dict(zip(BASE_TISSUES, base.mean(axis=0).tolist(), strict=True)),
+            "dominant_tissue_tets": {
+                t: int((dominant == i).sum()) for i, t in enumerate(BASE_TISSUES)
+            },
+        },
+        "carry": {**carry_info, "squeezed_to_plates": squeeze, "untangled": repairs},
+        "frame": {
+            "axis": axis.tolist(),
+            "nipple": nipple.tolist(),
+            "transverse": transverse.tolist(),
+        },
+        "support_plane": {
+            "point_mm": (axis * (0.5 * (za[0] + za[1]) - 0.5 * target_t)).tolist(),
+            "normal": axis.tolist(),
+        },
+        "paddle_plane": {
+            "point_mm": (axis * (0.5 * (za[0] + za[1]) + 0.5 * target_t)).tolist(),
+            "normal": (-axis).tolist(),
+        },
+        "force_thickness_curve": _curve(res.history, height),
+        "solves": solves,
+        "newton_history": newton,
+        "newton_iterations": int(sum(h.get("iterations") or 0 for h in res.history)),
+        "linear_solver": res.linear_solver,
+        "software": {"phantomgen": __version__, "fem": "bundled"},
+    }
+
+
+def plot_force_thickness(record: dict, path: str | Path) -> None:
+    """Write the force–thickness curve of a compression record as a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    c = record["force_thickness_curve"]
+    h = record["mesh_uncompressed_thickness_mm"]
+    fig, ax = plt.subplots(figsize=(5, 3.6), dpi=120)
+    ax.plot([h] + c["thickness_mm"], [0.0] + c["paddle_force_N"], "o-", ms=3, label="FE model")
+    ax.axhline(CLINICAL["mean_force_N"], color="0.5", ls="--", lw=1, label="clinical mean ~100 N")
+    ax.invert_xaxis()
+    ax.set_xlabel("plate separation (mm)")
+    ax.set_ylabel("paddle force (N)")
+    ax.set_title(f"{record['view'].upper()} compression, {record['mesh']['n_tets']} tets")
+    ax.legend(frameon=False, fontsize=8)
+    fig.tight_layout()
+    tmp = Path(path).with_suffix(".tmp.png")
+    fig.savefig(tmp)
+    plt.close(fig)
+    tmp.replace(path)
+
+
+def write_fe_compression(result: FECompressionResult, folder: str | Path) -> Path:
+    """Write a compressed phantom folder with the FE artefacts beside it.
+
+    ``phantom.json`` + PLYs (the compressed surfaces), ``compression.json`` (the record),
+    ``fe_mesh.vtu`` (the deformed tet mesh with material id, tissue fractions, J, pressure
+    and stress), ``force_thickness.png``.
+    """
+    from phantomgen.core.atomic import atomic_write_json
+    from phantomgen.core.phantom import write_phantom
+
+    out = Path(folder)
+    write_phantom(result.phantom, out)
+    frac = {f"fraction_{t}": result.tissue_fractions[:, i] for i, t in enumerate(BASE_TISSUES)}
+    fem.write_vtu(
+        out / "fe_mesh.vtu", result.mesh, result.result, deformed=True, extra_cell_data=frac
+    )
+    plot_force_thickness(result.record, out / "force_thickness.png")
+    atomic_write_json(out / "compression.json", result.record)
+    return out

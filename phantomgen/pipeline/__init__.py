@@ -1,0 +1,2 @@
+"""Pipelines that join the stages: ``phantomgen run`` (:mod:`.run`) and the compression-model
+comparison (:mod:`.compare`)."""

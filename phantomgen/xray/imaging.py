@@ -1,0 +1,468 @@
+"""The imaging chain: path lengths -> polyenergetic primary -> a-Se detector -> images.
+
+For each view of a compressed phantom (CC frame: compression along z, breast
+support at the lowest point):
+
+1. per-surface path lengths ``L_s`` (:func:`phantomgen.xray.project.path_lengths`);
+2. line integrals ``Σ_s Δμ_s(E) L_s`` per energy bin (:mod:`phantomgen.xray.materials`),
+   in chunks of energies so memory stays bounded;
+3. expected detector signal and quantum variance (:func:`phantomgen.xray.detector.signal_moments`)
+   with the per-pixel inverse square and obliquity of the fluence;
+4. detector and focal-spot blur, scatter (Boone 2000 SPR, DM only with the grid),
+   then the seeded noise draw (:func:`phantomgen.xray.detector.detect_from_moments`);
+5. the raw image ("for processing", linear ADU) and the processed image ("for
+   presentation": log, the seed's sigmoidal characteristic curve, displayed
+   with attenuation bright).
+
+Exposure: a given mAs, or an automatic-exposure rule (see :func:`aec_mas`).
+The entrance air kerma on the central axis at the breast's upper surface is
+reported, and the mean glandular dose = spectral DgN × that kerma, with DgN from our own
+Monte Carlo table (:mod:`phantomgen.xray.dosimetry`) for the compressed thickness and the
+breast tissue's glandular fraction by weight.  A DBT sweep's MGD uses the 0° DgN for every
+view (tomosynthesis T-factors are not applied; they lower the dose of a ±25° sweep by a few
+per cent).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field, replace
+
+import numpy as np
+
+from phantomgen.core.geometry import View, breast_views
+from phantomgen.core.phantom import SurfacePhantom
+from phantomgen.xray.detector import (
+    VICTRE_GRID,
+    DetectorModel,
+    SignalMoments,
+    breast_diameter_from_area,
+    detect_from_moments,
+    fluence_scale_for_view,
+    focal_spot_sigma_mm,
+    mean_signal_e,
+    signal_moments,
+    spr_boone2000,
+    to_adu,
+)
+from phantomgen.xray.dosimetry import (
+    breast_glandular_fraction_by_weight,
+    load_dgn_table,
+    spectral_dgn,
+)
+from phantomgen.xray.materials import contract_path_lengths, delta_mu_table, phantom_material_pairs
+from phantomgen.xray.project import path_lengths
+from phantomgen.xray.spectra import PRESETS as SPECTRUM_PRESETS
+from phantomgen.xray.spectra import Spectrum, make_spectrum
+from phantomgen.xray.systems import ImagingSystem
+
+
+@dataclass(frozen=True)
+class ExposureSettings:
+    """How one acquisition (DM image or DBT sweep) is exposed and processed.
+
+    Attributes
+    ----------
+    mas : float or None
+        Tube load for the whole acquisition (a DBT sweep splits it evenly over
+        its views).  ``None``: automatic exposure (:func:`aec_mas`).
+    aec_detector_kerma_ugy : float
+        AEC target: the mean signal over the full-thickness region equals that of
+        an unattenuated beam giving this air kerma at the detector (a constant-signal
+        AEC: the mAs follows thickness and density).  The default, 250 µGy, is our
+        calibration, not a vendor's AEC table: the default 50 mm breast (21 % glandular
+        by weight) gets an entrance air kerma of 5.2 mGy at W/Rh 28 kVp and a mean
+        glandular dose of 1.6 mGy (docs/imaging.md compares this with published
+        clinical doses).
+    dbt_dose_factor : float
+        A DBT sweep's total mAs relative to the DM AEC mAs.
+    scatter : bool
+        Add scatter by the Boone et al. 2000 scatter-to-primary ratio.
+    noise : bool
+        Draw quantum and electronic noise (seeded).
+    bin_kev : float
+        Energy bin width used for imaging (the spectrum is rebinned to it).
+    seed : int
+    """
+
+    mas: float | None = None
+    aec_detector_kerma_ugy: float = 250.0
+    dbt_dose_factor: float = 1.0
+    scatter: bool = True
+    noise: bool = True
+    bin_kev: float = 1.0
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class ViewImage:
+    """One simulated view.
+
+    Attributes
+    ----------
+    view : View
+    raw_adu : (rows, cols) uint16
+        "For processing": linear in detector signal.
+    presentation : (rows, cols) uint16
+        "For presentation": log + sigmoid, attenuation bright (12 bits used).
+    mean_e : (rows, cols) float32
+        Expected signal (no noise), electrons.
+    path_breast_mm : (rows, cols) float32
+        Path length through the outer surface (the breast mask is > 0).
+    info : dict
+        Angle, mAs, spectrum, SPR, timings.
+    """
+
+    view: View
+    raw_adu: np.ndarray
+    presentation: np.ndarray
+    mean_e: np.ndarray
+    path_breast_mm: np.ndarray
+    info: dict = field(default_factory=dict)
+
+
+def beam_spectrum(system: ImagingSystem, mode: str, bin_kev: float = 1.0) -> Spectrum:
+    """The system's spectrum for DM or DBT, rebinned to ``bin_kev``."""
+    key, kvp = (
+        (system.dm_spectrum, system.dm_kvp)
+        if mode == "dm"
+        else (system.dbt_spectrum, system.dbt_kvp)
+    )
+    s = make_spectrum(replace(SPECTRUM_PRESETS[key], kvp=float(kvp)))
+    return s.rebin(bin_kev) if bin_kev != s.bin_kev else s
+
+
+def stacked_path_lengths(phantom: SurfacePhantom, view: View) -> np.ndarray:
+    """(s, rows, cols) float32 path lengths, surfaces in phantom order, mm."""
+    return np.stack([path_lengths(s.vertices, s.faces, view) for s in phantom.surfaces])
+
+
+def expected_moments(
+    model: DetectorModel,
+    spectrum: Spectrum,
+    delta_mu: np.ndarray,
+    lengths: np.ndarray,
+    view: View,
+    mas: float,
+    *,
+    chunk_energies: int = 4,
+) -> SignalMoments:
+    """Expected signal moments of one view, summed over chunks of energy bins.
+
+    Parameters
+    ----------
+    model : DetectorModel
+    spectrum : Spectrum
+        Fluence per mm² per mAs per bin at ``spectrum.distance_mm``.
+    delta_mu : (s, k) float
+        Per-surface Δμ, 1/mm.
+    lengths : (s, rows, cols) float32
+        Path lengths, mm.
+    view : View
+    mas : float
+    """
+    e = np.asarray(spectrum.energies_kev)
+    phi = np.asarray(spectrum.fluence) * float(mas)
+    keep = np.flatnonzero(phi > phi.max() * 1e-6)  # empty bins cost time and add nothing
+    scale = fluence_scale_for_view(view, spectrum.distance_mm)
+    total = None
+    for k0 in range(0, len(keep), chunk_energies):
+        ks = keep[k0 : k0 + chunk_energies]
+        line = contract_path_lengths(delta_mu[:, ks], lengths)
+        mom = signal_moments(model, e[ks], phi[ks], line, fluence_scale=scale)
+        if total is None:
+            total = mom
+        else:
+            total = SignalMoments(
+                *(a + b for a, b in zip(_fields(total), _fields(mom), strict=True))
+            )
+    return total
+
+
+def _fields(m: SignalMoments):
+    return (m.incident_photons, m.absorbed_photons, m.mean_e, m.var_e)
+
+
+def aec_mas(
+    mean_e_per_mas: np.ndarray,
+    breast: np.ndarray,
+    unattenuated_e_per_ugy: float,
+    target_kerma_ugy: float,
+) -> float:
+    """mAs that brings the mean signal over the AEC region to the target.
+
+    The signal is linear in mAs, so mAs = target / (mean signal per mAs over the
+    region), with target = (signal of an unattenuated beam per µGy at the detector)
+    × ``target_kerma_ugy``.  ``breast`` is the boolean (rows, cols) region.
+    """
+    if not breast.any():
+        raise ValueError("the breast does not project onto the detector; check the geometry")
+    per_mas = float(mean_e_per_mas[breast].mean())
+    return target_kerma_ugy * unattenuated_e_per_ugy / per_mas
+
+
+def glandular_dose(
+    phantom: SurfacePhantom, spectrum: Spectrum, thickness_mm: float, entrance_air_kerma_mgy: float
+) -> dict:
+    """Mean glandular dose of an exposure, with what it was computed from (JSON-able).
+
+    MGD = DgN(spectrum, thickness, glandular fraction by weight) × entrance air kerma.  Outside
+    the DgN table (thickness 20–110 mm) the dose is ``None`` and ``note`` says why; the images
+    are still made.
+    """
+    g = breast_glandular_fraction_by_weight(phantom)
+    table = load_dgn_table()
+    record = {
+        "glandular_fraction_by_weight": g,
+        "dgn_table": "phantomgen/data/dgn_table.npz (own Monte Carlo, docs/dosimetry.md)",
+        "dgn_mgy_per_mgy": None,
+        "mean_glandular_dose_mgy": None,
+        "note": "",
+    }
+    try:
+        dgn = spectral_dgn(spectrum.energies_kev, spectrum.fluence, thickness_mm, g, table)
+    except ValueError as exc:
+        record["note"] = f"no MGD: {exc}"
+        return record
+    record["dgn_mgy_per_mgy"] = dgn
+    record["mean_glandular_dose_mgy"] = dgn * entrance_air_kerma_mgy
+    return record
+
+
+def presentation_image(raw_e: np.ndarray, flat_e, breast: np.ndarray) -> np.ndarray:
+    """Log, sigmoid characteristic curve, attenuation bright; (rows, cols) uint16 (12 bits).
+
+    ``p = −ln(signal / flat)`` is the measured line integral; the seed's screen-film
+    look is a logistic curve of it, centred on the breast's median and scaled to its
+    5–95 % range, so dense tissue is bright (MONOCHROME2, higher = brighter).
+    """
+    p = -np.log(np.clip(raw_e, 1.0, None) / flat_e)
+    lo, mid, hi = np.percentile(p[breast], [5, 50, 95]) if breast.any() else (0.0, 0.5, 1.0)
+    gamma = 6.0 / max(hi - lo, 1e-6)
+    display = 1.0 / (1.0 + np.exp(-gamma * (p - mid)))
+    return np.rint(display * 4095).astype(np.uint16)
+
+
+def simulate(
+    phantom: SurfacePhantom,
+    system: ImagingSystem,
+    mode: str = "dm",
+    settings: ExposureSettings = ExposureSettings(),
+    progress=None,
+) -> tuple[list[ViewImage], dict]:
+    """DM image or DBT sweep of a compressed phantom.
+
+    Parameters
+    ----------
+    phantom : SurfacePhantom
+        Compressed (CC frame), outermost surface first.
+    system : ImagingSystem
+    mode : {"dm", "dbt"}
+    settings : ExposureSettings
+    progress : callable(stage, done, total), optional
+
+    Returns
+    -------
+    views : list of ViewImage
+    record : dict
+        Exposure (mAs per view, kVp, spectrum, HVL), entrance air kerma, SPR,
+        seed and timings — JSON-able.
+    """
+    if mode not in ("dm", "dbt"):
+        raise ValueError(f"mode must be 'dm' or 'dbt', got {mode!r}")
+    report = progress or (lambda stage, done, total: None)
+    t_start = time.perf_counter()
+    rng = np.random.default_rng(settings.seed)
+    geometry = system.dm_geometry() if mode == "dm" else system.geometry
+    v = phantom.outer.vertices
+    bounds = np.stack([v.min(axis=0), v.max(axis=0)])
+    thickness = float(bounds[1, 2] - bounds[0, 2])
+    views = breast_views(geometry, bounds)
+    spectrum = beam_spectrum(system, mode, settings.bin_kev)
+    # The readout gain keeps the default's ADU per unit air kerma at any pitch (binning).
+    gain = DetectorModel.gain_adu_per_e * (0.085 / geometry.pixel_mm) ** 2
+    model = DetectorModel(pixel_mm=geometry.pixel_mm, gain_adu_per_e=gain)
+    dmu = delta_mu_table(phantom_material_pairs(phantom), spectrum.energies_kev)
+    grid = VICTRE_GRID if (mode == "dm" and system.dm_grid) else None
+    object_height = geometry.breast_support_gap_mm + thickness / 2
+    fs_sigma = focal_spot_sigma_mm(
+        geometry.source_to_detector_mm, object_height, focal_spot_mm=system.focal_spot_mm
+    )
+
+    # Exposure: the DM (or central DBT) view at 1 mAs decides the AEC.
+    central = views[len(views) // 2]
+    lengths_c = stacked_path_lengths(phantom, central)
+    breast_c = lengths_c[0] > 0
+    e = np.asarray(spectrum.energies_kev)
+    # Unattenuated signal per mAs at the spectrum's reference distance, one pixel.
+    flat_ref = float(mean_signal_e(model, e, spectrum.fluence, np.zeros((len(e), 1, 1)))[0, 0])
+    sid = geometry.source_to_detector_mm
+    flat_sid = flat_ref * (spectrum.distance_mm / sid) ** 2
+    mom_c = None
+    if settings.mas is None:
+        mom_c = expected_moments(model, spectrum, dmu, lengths_c, central, 1.0)
+        per_ugy = flat_sid / spectrum.air_kerma_ugy_per_mas(sid)
+        # The AEC region: where the ray crosses >= 90 % of the compressed thickness (the
+        # periphery, thinner and brighter, would under-expose the breast).
+        full = breast_c & (lengths_c[0] >= 0.9 * thickness)
+        mas_dm = aec_mas(mom_c.mean_e, full, per_ugy, settings.aec_detector_kerma_ugy)
+        total_mas = mas_dm * (settings.dbt_dose_factor if mode == "dbt" else 1.0)
+    else:
+        total_mas = float(settings.mas)
+    mas_view = total_mas / len(views)
+    area = float(np.count_nonzero(breast_c)) * central.pixel_mm[0] * central.pixel_mm[1]
+    spr = spr_boone2000(thickness, breast_diameter_from_area(area)) if settings.scatter else 0.0
+
+    out = []
+    for k, view in enumerate(views):
+        t0 = time.perf_counter()
+        lengths = lengths_c if view is central else stacked_path_lengths(phantom, view)
+        breast = lengths[0] > 0
+        if view is central and mom_c is not None:
+            # every moment is linear in the mAs: the AEC's 1 mAs evaluation scales
+            mom = SignalMoments(
+                mom_c.incident_photons * mas_view,
+                mom_c.absorbed_photons * mas_view,
+                mom_c.mean_e * mas_view,
+                mom_c.var_e * mas_view,
+            )
+        else:
+            mom = expected_moments(model, spectrum, dmu, lengths, view, mas_view)
+        det = detect_from_moments(
+            model,
+            mom,
+            rng=rng if settings.noise else None,
+            focal_spot_sigma_mm=fs_sigma,
+            spr=spr,
+            scatter_mask=breast,
+            grid=grid,
+            noise=settings.noise,
+        )
+        flat = flat_ref * fluence_scale_for_view(view, spectrum.distance_mm) * mas_view
+        flat = flat * (grid.primary_transmission if grid else 1.0)
+        raw = to_adu(det.image_e, model)
+        saturated = float(np.mean(raw[breast] == 2**model.bits - 1)) if breast.any() else 0.0
+        out.append(
+            ViewImage(
+                view,
+                to_adu(det.image_e, model),
+                presentation_image(det.image_e, flat, breast),
+                det.mean_e.astype(np.float32),  # a sweep keeps every view: float32 halves it
+                lengths[0].copy(),
+                {
+                    "index": k,
+                    "angle_deg": float(geometry.angles_deg()[k]),
+                    "mas": mas_view,
+                    "saturated_breast_fraction": saturated,
+                    "time_s": time.perf_counter() - t0,
+                },
+            )
+        )
+        report(f"{mode} views", k + 1, len(views))
+
+    entrance_distance = geometry.source_to_detector_mm - geometry.breast_support_gap_mm - thickness
+    esak_mgy = spectrum.air_kerma_ugy_per_mas(entrance_distance) * total_mas / 1000.0
+    dose = glandular_dose(phantom, spectrum, thickness, esak_mgy)
+    record = {
+        "mode": mode,
+        "system": system.name,
+        "views": len(views),
+        "thickness_mm": thickness,
+        "kvp": spectrum.spec.kvp,
+        "spectrum": spectrum.spec.label,
+        "hvl_mm_al": spectrum.hvl_mm_al,
+        "mean_energy_kev": spectrum.mean_energy_kev,
+        "total_mas": total_mas,
+        "mas_per_view": mas_view,
+        "aec": settings.mas is None,
+        "entrance_air_kerma_mgy": esak_mgy,
+        "mean_glandular_dose_mgy": dose["mean_glandular_dose_mgy"],
+        "dosimetry": dose,
+        "saturated_breast_fraction": max(v.info["saturated_breast_fraction"] for v in out),
+        "spr": spr,
+        "grid": asdict(grid) if grid else None,
+        "focal_spot_sigma_mm": fs_sigma,
+        "detector": asdict(model),
+        "settings": asdict(settings),
+        "wall_time_s": time.perf_counter() - t_start,
+    }
+    return out, record
+
+
+def write_images(
+    views: list[ViewImage],
+    record: dict,
+    system: ImagingSystem,
+    out_dir,
+    *,
+    laterality: str = "L",
+    subject_id: str = "phantomgen",
+    provenance: dict | None = None,
+) -> list[str]:
+    """Write DICOM (for processing and for presentation), 16-bit TIFF and PNG per view.
+
+    DM: ``dm_for_processing.dcm``, ``dm_for_presentation.dcm``, ``dm_raw.tif``,
+    ``dm.png``.  DBT: ``dbt/proj_XX_for_processing.dcm`` (one series),
+    ``dbt/proj_XX_for_presentation.dcm``, ``dbt/proj_XX.png``.  Returns the paths
+    written, relative to ``out_dir``.
+    """
+    from pathlib import Path
+
+    from phantomgen.xray.image_io import (
+        AcquisitionInfo,
+        dicom_dataset,
+        write_dicom,
+        write_png_preview,
+        write_tiff16,
+    )
+
+    out = Path(out_dir)
+    mode = record["mode"]
+    spec = SPECTRUM_PRESETS[system.dm_spectrum if mode == "dm" else system.dbt_spectrum]
+    geometry = system.dm_geometry() if mode == "dm" else system.geometry
+    thickness = record["thickness_mm"]
+    written = []
+    for k, v in enumerate(views):
+        info = AcquisitionInfo(
+            view="CC",
+            laterality=laterality,
+            kvp=record["kvp"],
+            target=spec.target,
+            filter_material=spec.filter_material,
+            filter_mm=spec.filter_mm,
+            exposure_mas=v.info["mas"],
+            body_part_thickness_mm=thickness,
+            source_to_detector_mm=geometry.source_to_detector_mm,
+            source_to_patient_mm=geometry.source_to_detector_mm
+            - geometry.breast_support_gap_mm
+            - thickness,
+            pixel_spacing_mm=(v.view.pixel_mm[1], v.view.pixel_mm[0]),
+            manufacturer=system.manufacturer,
+            model=system.model,
+            entrance_dose_mgy=record["entrance_air_kerma_mgy"] / len(views),
+            organ_dose_mgy=None
+            if record.get("mean_glandular_dose_mgy") is None
+            else record["mean_glandular_dose_mgy"] / len(views),
+            angle_deg=v.info["angle_deg"],
+            subject_id=subject_id,
+            provenance={"seed": record["settings"]["seed"], **(provenance or {})},
+        )
+        stem = "dm" if mode == "dm" else f"dbt/proj_{k:02d}"
+        for processing, image in ((True, v.raw_adu), (False, v.presentation)):
+            ds = dicom_dataset(
+                image,
+                info,
+                for_processing=processing,
+                projection=mode == "dbt",
+                series_key=mode,
+                instance_number=k + 1,
+            )
+            suffix = "for_processing" if processing else "for_presentation"
+            write_dicom(out / f"{stem}_{suffix}.dcm", ds)
+            written.append(f"{stem}_{suffix}.dcm")
+        if mode == "dm":
+            write_tiff16(out / "dm_raw.tif", v.raw_adu)
+            written.append("dm_raw.tif")
+        write_png_preview(out / f"{stem}.png", v.presentation)
+        written.append(f"{stem}.png")
+    return written

@@ -1,0 +1,255 @@
+"""FE breast compression end to end: closed form, a synthetic breast, force control, bad input."""
+
+import json
+
+import numpy as np
+import pytest
+import trimesh
+from scipy.optimize import brentq
+
+from phantomgen.compress.fe import FEOptions, compress_fe, write_fe_compression
+from phantomgen.compress.simple import CompressionError, compress_simple
+from phantomgen.core.meshcheck import validate_phantom
+from phantomgen.core.phantom import Surface, SurfacePhantom, read_phantom
+from phantomgen.subject.synth import SubjectParams, synthesize_phantom
+
+E, NU = 5.0, 0.499
+
+
+@pytest.fixture(scope="module")
+def breast():
+    """A 300 mL synthetic breast at 2 mm (chest wall on x = 0, five nested surfaces)."""
+    p = SubjectParams.draw(3, volume_ml=300, glandular_fraction=0.2)
+    return synthesize_phantom(p, voxel_mm=2.0, seed=3)
+
+
+@pytest.fixture(scope="module")
+def cc_half(breast):
+    h = float(np.ptp(breast.outer.vertices[:, 2]))
+    return h, compress_fe(breast, FEOptions(thickness_mm=0.5 * h, target_tets=12000))
+
+
+def _box_phantom(size=40.0):
+    m = trimesh.creation.box(extents=(size, size, size))
+    m = m.subdivide().subdivide()
+    v = m.vertices + [size / 2, 0.0, 0.0]  # chest wall on x = 0
+    return SurfacePhantom((Surface("breast", v, m.faces, "adipose", None),))
+
+
+def _coupled_closed_form(s, mu, lam):
+    """Lateral stretch and nominal stress of the coupled neo-Hookean between plates."""
+    t = brentq(lambda t: mu * (t * t - 1) + lam * np.log(s * t * t), 1.0, 3.0, xtol=1e-14)
+    return t, mu * (s * s - t * t) / s
+
+
+def test_homogeneous_box_matches_closed_form(tmp_path):
+    """A cube of one tissue with a sliding chest wall deforms homogeneously: the FE force and
+    lateral stretch are the closed form's (DESIGN.md), through meshing, materials and carry."""
+    table = tmp_path / "m.toml"
+    table.write_text(f'[law]\nform = "coupled"\n[tissues.adipose]\nE_kpa = {E}\nnu = {NU}\n')
+    ph = _box_phantom(40.0)
+    res = compress_fe(ph, FEOptions(thickness_mm=20.0, mechanics=str(table), target_tets=3000))
+    r = res.record
+    mu, lam = E / (2 * (1 + NU)), E * NU / ((1 + NU) * (1 - 2 * NU))
+    t, P = _coupled_closed_form(0.5, mu, lam)
+    assert t == pytest.approx(1.4128, abs=1e-4) and P == pytest.approx(-5.824, abs=1e-3)
+    assert r["plate_force_N"] == pytest.approx(-P * 40 * 40 / 1000, rel=2e-3)
+    assert r["support_force_N"] == pytest.approx(r["plate_force_N"], rel=1e-6)
+    v = res.phantom.outer.vertices
+    assert np.ptp(v[:, 2]) == pytest.approx(20.0, abs=1e-6)
+    assert np.ptp(v[:, 0]) == pytest.approx(40 * t, rel=1e-3)
+    assert np.ptp(v[:, 1]) == pytest.approx(40 * t, rel=1e-3)
+    assert v[:, 0].min() == pytest.approx(0.0, abs=1e-6)  # the wall stays on x = 0
+    # the whole face is in contact: the contact area is the deformed face, (40 t)^2
+    assert r["contact_area_mm2"]["paddle"] == pytest.approx((40 * t) ** 2, rel=1e-3)
+    assert r["mean_contact_pressure_kpa"] == pytest.approx(-P / t**2, rel=2e-3)
+    assert r["min_J"] == pytest.approx(0.5 * t * t, rel=1e-3)
+
+
+def test_cc_half_thickness_breast(breast, cc_half, tmp_path):
+    h, res = cc_half
+    r = res.record
+    target = 0.5 * h
+    assert abs(r["thickness_reached_mm"] - target) <= 0.1
+    assert r["plate_separation_mm"] == pytest.approx(target, abs=1e-9)
+    assert abs(r["mesh_volume_change"]) < 5e-3
+    assert r["max_abs_relative_volume_change"] < 5e-3
+    assert r["inverted_elements"] == 0 and r["min_J"] > 0
+    assert r["plate_force_N"] > 0
+    assert r["support_force_N"] == pytest.approx(r["plate_force_N"], rel=1e-3)
+    assert r["contact_area_mm2"]["paddle"] > 1000.0
+    assert 0 < r["mean_contact_pressure_kpa"] < r["peak_contact_pressure_kpa"]
+    assert r["max_principal_stretch"] > 1.3
+    curve = r["force_thickness_curve"]
+    assert np.all(np.diff(curve["paddle_force_N"]) > 0)  # force grows as the plates close
+    assert curve["thickness_mm"][-1] == pytest.approx(target, abs=1e-6)
+    validate_phantom(res.phantom)  # every carried surface closed, manifold, nested
+    assert [s.name for s in res.phantom.surfaces] == [s.name for s in breast.surfaces]
+    assert r["materials"]["mean_fractions"]["glandular"] > 0.05
+    # the written folder reads back; VTU and PNG are there
+    write_fe_compression(res, tmp_path / "c")
+    back = read_phantom(tmp_path / "c")
+    np.testing.assert_array_equal(back.outer.vertices, res.phantom.outer.vertices)
+    rec = json.loads((tmp_path / "c" / "compression.json").read_text())
+    assert rec["model"] == "fe" and rec["inverted_elements"] == 0
+    assert (tmp_path / "c" / "fe_mesh.vtu").stat().st_size > 10_000
+    assert (tmp_path / "c" / "force_thickness.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_fe_differs_from_simple_model_as_physics_says(breast, cc_half):
+    """The FE breast flattens against the paddle (large contact area) and its chest wall stays
+    on x = 0; the simple model's affine map touches the paddle at a point only."""
+    from phantomgen.pipeline.compare import contact_area_mm2
+
+    h, res = cc_half
+    simple, rec_s = compress_simple(breast, 0.5 * h, "cc")
+    fe_area = res.record["contact_area_mm2"]["paddle"]
+    pad = rec_s["paddle_plane"]
+    simple_area = contact_area_mm2(
+        simple.outer.vertices, simple.outer.faces, pad["point_mm"], [0, 0, 1]
+    )
+    assert fe_area > 5 * simple_area
+    # the wall slides in its plane: the smoothed field leaves it by hundredths of a mm (its
+    # spline spreads the FE's u_x = 0 over ±2 mm); only its rim, where the fine surface pokes
+    # out of the coarsened mesh, follows the neighbouring side faces
+    x0 = breast.outer.vertices[:, 0] < 1e-6
+    dx = np.abs(res.phantom.outer.vertices[: len(x0)][x0, 0])  # the original vertices
+    assert np.percentile(dx, 50) < 0.01 and np.percentile(dx, 90) < 0.05 and dx.max() < 2.5
+
+
+def test_force_control_reaches_the_force(breast, cc_half):
+    h, res = cc_half
+    f_half = res.record["plate_force_N"]
+    target = 0.6 * f_half
+    r = compress_fe(breast, FEOptions(force_n=target, target_tets=12000)).record
+    assert r["plate_force_N"] == pytest.approx(target, rel=0.011)
+    assert 0.5 * h < r["plate_separation_mm"] < h
+    assert r["inverted_elements"] == 0
+
+
+def test_mlo_converges(breast):
+    axis = np.array([0, np.sin(np.pi / 4), np.cos(np.pi / 4)])
+    h = float(np.ptp(breast.outer.vertices @ axis))
+    res = compress_fe(breast, FEOptions(thickness_mm=0.6 * h, view="mlo", target_tets=8000))
+    r = res.record
+    za = res.phantom.outer.vertices @ axis
+    assert abs(np.ptp(za) - 0.6 * h) <= 0.1
+    assert abs(r["mesh_volume_change"]) < 5e-3 and r["inverted_elements"] == 0
+    validate_phantom(res.phantom)
+
+
+def test_bad_inputs_are_named(breast, tmp_path):
+    h = float(np.ptp(breast.outer.vertices[:, 2]))
+    with pytest.raises(CompressionError, match="only .* mm thick"):
+        compress_fe(breast, FEOptions(thickness_mm=h + 5))
+    with pytest.raises(CompressionError, match="at least 25%"):
+        compress_fe(breast, FEOptions(thickness_mm=0.1 * h))
+    with pytest.raises(CompressionError, match="exactly one"):
+        FEOptions(thickness_mm=40.0, force_n=100.0)
+    with pytest.raises(CompressionError, match="positive number"):
+        FEOptions(thickness_mm=float("nan"))
+    # a hole in the outer surface
+    o = breast.outer
+    holed = SurfacePhantom((Surface(o.name, o.vertices, o.faces[10:], o.material, None),))
+    with pytest.raises(CompressionError, match="watertight|boundary|hole"):
+        compress_fe(holed, FEOptions(thickness_mm=0.5 * h, target_tets=3000))
+    # a solve that cannot finish: one step attempt only -> the last converged state is saved
+    state = tmp_path / "state.npz"
+    with pytest.raises(CompressionError, match="did not converge.*saved to") as err:
+        compress_fe(
+            breast,
+            FEOptions(thickness_mm=0.5 * h, target_tets=3000, steps=1, max_steps=1),
+            checkpoint=state,
+        )
+    assert state.is_file() and str(state) in str(err.value)
+
+
+def test_squeeze_keeps_order_and_brings_points_between_plates():
+    from phantomgen.compress.fe import squeeze_to_plates
+
+    rng = np.random.default_rng(0)
+    xy = rng.uniform(-20, 20, (400, 2))
+    # columns of three points each (skin, tissue below it), some poking beyond z = 10
+    z_top = 10.0 + rng.uniform(-1.0, 0.8, 400)
+    pts = np.concatenate([np.c_[xy, z_top - d] for d in (0.0, 1.0, 6.0)])
+    planes = [
+        (np.array([0, 0, -10.0]), np.array([0, 0, 1.0])),
+        (np.array([0, 0, 10.0]), np.array([0, 0, -1.0])),
+    ]
+    out, info = squeeze_to_plates(pts, planes, thickness_mm=20.0)
+    z = out[:, 2].reshape(3, 400)
+    assert z.max() <= 10.0 + 1e-12 and info["max_penetration_mm"][1] == pytest.approx(
+        z_top.max() - 10.0
+    )
+    assert (z[0] > z[1]).all() and (z[1] > z[2]).all()  # order along the normal kept
+    np.testing.assert_array_equal(out[:, :2], pts[:, :2])  # moves only along the normal
+    far = pts[:, 2] < 10.0 - 4 * 0.8 - 1e-9  # below the widest band: untouched
+    np.testing.assert_array_equal(out[far], pts[far])
+
+
+def test_untangle_removes_a_fold_with_a_local_affine_patch():
+    from phantomgen.compress.fe import untangle
+    from phantomgen.core.meshcheck import self_intersecting_pairs, surfaces_intersect
+
+    m = trimesh.creation.icosphere(subdivisions=3, radius=10.0)
+    ref = np.array(m.vertices)
+    k = int(np.argmax(ref[:, 2]))
+    moved = ref.copy()
+    moved[k] = [0.0, 0.0, -11.0]  # the north pole pushed through the south: a fold
+    assert len(self_intersecting_pairs(moved, m.faces))
+    (fixed,), rep = untangle([moved], [m.faces], [ref], [None])
+    assert len(self_intersecting_pairs(fixed, m.faces)) == 0 and rep["crossing_faces_left"] == 0
+    assert rep["rounds"] == 1
+    # the crossing faces are within 1 mm of the poles; the blend reaches 3 mm beyond them
+    far = np.linalg.norm(ref - ref[k], axis=1) > 4.0
+    far &= np.linalg.norm(ref - [0, 0, -10.0], axis=1) > 4.0
+    np.testing.assert_array_equal(fixed[far], moved[far])  # only the fold's neighbourhood moves
+    (same,), rep = untangle([ref * 1.1], [m.faces], [ref], [None])
+    np.testing.assert_array_equal(same, ref * 1.1)
+    assert rep["rounds"] == 0
+
+    # a child 0.1 mm inside its parent, pushed through it by a local bump: the patch is
+    # affine in the core, so child and parent are apart again
+    child = trimesh.creation.icosphere(subdivisions=3, radius=9.9)
+    rot = trimesh.transformations.rotation_matrix(0.3, [1, 2, 3])[:3, :3]
+    c_ref = child.vertices @ rot.T
+    c_moved = c_ref * 0.8
+    bump = np.exp(-np.sum((c_ref - [10.0, 0, 0]) ** 2, axis=1) / 4.0)
+    c_moved[:, 0] += 0.3 * bump
+    p_moved = ref * 0.8
+    assert len(surfaces_intersect(c_moved, child.faces, p_moved, m.faces))
+    (p_fix, c_fix), rep = untangle(
+        [p_moved, c_moved], [m.faces, child.faces], [ref, c_ref], [None, 0]
+    )
+    assert rep["crossing_faces_left"] == 0
+    assert len(surfaces_intersect(c_fix, child.faces, p_fix, m.faces)) == 0
+    assert rep["max_change_mm"] < 0.5
+
+
+def test_cli_compress_fe_and_compare(breast, tmp_path):
+    from cli import main
+    from phantomgen.core.phantom import write_phantom
+
+    ph = breast
+    h = float(np.ptp(ph.outer.vertices[:, 2]))
+    write_phantom(ph, tmp_path / "ph")
+    out = tmp_path / "fe"
+    args = ["compress", str(tmp_path / "ph"), "--model", "fe", "--thickness", f"{0.6 * h}"]
+    assert main(args + ["--target-tets", "12000", "--out", str(out)]) == 0
+    rec = json.loads((out / "compression.json").read_text())
+    assert rec["model"] == "fe" and abs(rec["thickness_reached_mm"] - 0.6 * h) <= 0.1
+    # the carried surface: the original vertices, then those its refinement added
+    n_added = rec["carry"]["refined"]["breast"]["vertices_added"]
+    assert len(read_phantom(out).outer.vertices) == len(ph.outer.vertices) + n_added
+    # a thickness the breast cannot reach is a clean error (exit 2), not a traceback
+    bad = ["compress", str(tmp_path / "ph"), "--model", "fe", "--thickness", f"{h + 1}"]
+    assert main(bad + ["--out", str(tmp_path / "x")]) == 2
+    cmp_out = tmp_path / "cmp"
+    cmp = ["compare", str(tmp_path / "ph"), "--thickness", f"{0.6 * h}", "--target-tets", "12000"]
+    assert main(cmp + ["--out", str(cmp_out)]) == 0
+    table = json.loads((cmp_out / "comparison.json").read_text())
+    assert table["fe"]["contact_area_mm2"]["paddle"] > table["simple"]["contact_area_mm2"]["paddle"]
+    assert [r["surface"] for r in table["surfaces"]] == [s.name for s in ph.surfaces]
+    assert table["imaging"]["fe"]["breast_area_detector_mm2"] > 0
+    assert (cmp_out / "comparison.png").read_bytes()[:4] == b"\x89PNG"
+    assert (cmp_out / "simple" / "compression.json").is_file()

@@ -1,0 +1,97 @@
+"""phantomgen run's orchestration on a small analytic subject (fast)."""
+
+import json
+
+import numpy as np
+import pytest
+
+from phantomgen.core.geometry import SystemGeometry
+from phantomgen.pipeline.run import RunConfig, run
+from phantomgen.xray.project import path_lengths
+from phantomgen.xray.systems import ImagingSystem
+
+COARSE = SystemGeometry("coarse-test", 650.0, 600.0, 1.0, 50.0, 5)
+COARSE_IMAGING = ImagingSystem("coarse-test", "phantomgen", "test", COARSE, dm_pixel_mm=1.0)
+
+
+@pytest.fixture
+def config():
+    return RunConfig(thickness_mm=40.0, system=COARSE, dbt_binning=2, imaging=COARSE_IMAGING)
+
+
+def test_run_writes_everything_and_resumes(tmp_path, nested_phantom, config):
+    calls = []
+
+    def subject():
+        calls.append(1)
+        return nested_phantom
+
+    record = {"kind": "test", "seed": 1}
+    doc = run(tmp_path, subject, record, config)
+    assert len(calls) == 1
+    assert len(doc["projections"]) == 1 + 5
+    assert doc["compression"]["thickness_reached_mm"] == pytest.approx(40.0)
+    assert doc["compression"]["max_abs_relative_volume_change"] < 1e-3
+    saved = json.loads((tmp_path / "run.json").read_text())
+    assert saved["parameters"]["subject"] == record
+    assert (tmp_path / "compressed" / "compression.json").is_file()
+
+    with np.load(tmp_path / "projections" / "cc.npz") as z:
+        meta = json.loads(str(z["meta"]))
+        assert meta["surfaces"] == ["breast", "interior", "fgt25"]
+        cc_breast = z["breast"].copy()
+    assert cc_breast.dtype == np.float32
+    assert cc_breast.max() > 35.0  # about the compressed thickness, slightly oblique rays
+
+    assert (tmp_path / "images" / "dm_for_processing.dcm").is_file()
+    assert (tmp_path / "images" / "dm.png").is_file()
+    assert len(list((tmp_path / "images" / "dbt").glob("*_for_processing.dcm"))) == 5
+    assert doc["images"]["dbt"]["views"] == 5 and doc["images"]["dm"]["total_mas"] > 0
+
+    def stamps():
+        return {
+            p: p.stat().st_mtime_ns
+            for p in tmp_path.rglob("*")
+            if p.is_file() and p.name != "run.json" and "compressed" not in p.parts
+        }
+
+    mtimes = stamps()
+    run(tmp_path, subject, record, config)  # everything current: nothing recomputed
+    assert len(calls) == 1
+    assert mtimes == stamps()
+
+    (tmp_path / "projections" / "dbt_03.npz").write_bytes(b"damaged")
+    run(tmp_path, subject, record, config)  # a damaged view is recomputed, others kept
+    with np.load(tmp_path / "projections" / "dbt_03.npz") as z:
+        assert z["breast"].shape == tuple(doc["projections"][4]["shape"])
+
+
+def test_same_inputs_same_bytes(tmp_path, nested_phantom, config):
+    run(tmp_path / "a", lambda: nested_phantom, {"kind": "test"}, config)
+    run(tmp_path / "b", lambda: nested_phantom, {"kind": "test"}, config)
+    for sub in ("projections", "compressed", "subject", "images"):
+        files = sorted(
+            p.relative_to(tmp_path / "a") for p in (tmp_path / "a" / sub).rglob("*") if p.is_file()
+        )
+        assert files
+        for name in files:
+            a, b = ((tmp_path / d / name).read_bytes() for d in "ab")
+            if name.suffix == ".json":  # records: equal but for their wall times
+                a, b = ({**json.loads(x), "wall_time_s": 0} for x in (a, b))
+            assert a == b, name
+
+
+def test_projection_matches_direct_call(tmp_path, nested_phantom, config):
+    doc = run(tmp_path, lambda: nested_phantom, {"kind": "test"}, config)
+    from phantomgen.core.geometry import View
+    from phantomgen.core.phantom import read_phantom
+
+    compressed = read_phantom(tmp_path / "compressed")
+    with np.load(tmp_path / "projections" / "dbt_00.npz") as z:
+        view = View.from_dict(json.loads(str(z["meta"]))["view"])
+        stored = z["fgt25"].copy()
+    direct = path_lengths(
+        compressed.surface("fgt25").vertices, compressed.surface("fgt25").faces, view
+    )
+    np.testing.assert_array_equal(stored, direct)
+    assert doc["projections"][1]["angle_deg"] == pytest.approx(-25.0)
