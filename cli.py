@@ -546,7 +546,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (ValueError, OSError) as exc:  # every phantomgen error is a ValueError
+    except (ValueError, OSError) as exc:  # every PhantomgenError is a ValueError
         print(f"phantomgen {args.command}: error: {exc}", file=sys.stderr)
         return 2
 

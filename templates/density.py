@@ -14,12 +14,13 @@ from __future__ import annotations
 import numpy as np
 from scipy import ndimage
 
+from phantomgen.core.errors import PhantomgenError
 from phantomgen.core.phantom import GLANDULAR_WEIGHTS
 
 _W25, _W75, _W100 = GLANDULAR_WEIGHTS[3], GLANDULAR_WEIGHTS[4], GLANDULAR_WEIGHTS[5]
 
 
-class DensityError(ValueError):
+class DensityError(PhantomgenError):
     """The requested glandular fraction cannot be reached in this breast."""
 
 

@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from phantomgen.core.atomic import atomic_save_npy, atomic_write_bytes, atomic_write_json
+from phantomgen.core.errors import PhantomgenError
 from phantomgen.core.phantom import (
     GLANDULAR_WEIGHTS,
     LabelVolume,
@@ -54,7 +55,7 @@ REFERENCE_FACES = 4000
 DEFAULT_LIBRARY = Path(__file__).parent / "data" / "library"
 
 
-class TemplateError(ValueError):
+class TemplateError(PhantomgenError):
     """A template or library folder is missing, corrupt or inconsistent."""
 
 

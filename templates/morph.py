@@ -31,6 +31,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 from scipy import ndimage
 
+from phantomgen.core.errors import PhantomgenError
 from phantomgen.core.phantom import (
     GLANDULAR_WEIGHTS,
     LabelVolume,
@@ -53,7 +54,7 @@ SHAPE_DRAW_LIMIT = 2.0
 GF_TOLERANCE = 5e-4
 
 
-class MorphError(ValueError):
+class MorphError(PhantomgenError):
     """A morph request cannot be met (bad parameters, a folding warp, an unreachable density)."""
 
 

@@ -90,6 +90,12 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.special import log_ndtr, ndtri, ndtri_exp
 
+from phantomgen.core.errors import PhantomgenError
+
+
+class SamplingError(PhantomgenError):
+    """A size/density sampling request outside the published distributions."""
+
 __all__ = [
     "BIRADS_VGF_BOUNDS",
     "DEFAULT_MODEL",
@@ -176,12 +182,12 @@ class SizeDensityModel:
     def __post_init__(self) -> None:
         for name in ("mu_ln_volume", "sigma_ln_volume", "mu_ln_vgf", "sigma_ln_vgf", "rho"):
             if not math.isfinite(getattr(self, name)):
-                raise ValueError(f"{name} must be finite, got {getattr(self, name)}")
+                raise SamplingError(f"{name} must be finite, got {getattr(self, name)}")
         for name in ("sigma_ln_volume", "sigma_ln_vgf"):
             if getattr(self, name) <= 0:
-                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+                raise SamplingError(f"{name} must be > 0, got {getattr(self, name)}")
         if not -1.0 < self.rho < 1.0:
-            raise ValueError(f"rho must lie strictly between -1 and 1, got {self.rho}")
+            raise SamplingError(f"rho must lie strictly between -1 and 1, got {self.rho}")
 
 
 def _default_model() -> SizeDensityModel:
@@ -241,7 +247,7 @@ def birads_category(vgf):
     g = np.asarray(vgf, dtype=float)
     if g.size and not (np.all(g >= 0.0) and np.all(g <= 1.0)):
         bad = g[~((g >= 0.0) & (g <= 1.0))].ravel()[0]
-        raise ValueError(
+        raise SamplingError(
             f"glandular fraction must be a fraction in [0, 1], got {bad}; "
             "pass fractions (0.19), not percent (19)"
         )
@@ -254,13 +260,13 @@ def _check_range(name: str, rng_: object, lo_min: float, hi_max: float) -> tuple
     try:
         lo, hi = (float(v) for v in rng_)  # type: ignore[union-attr]
     except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a (lo, hi) pair of numbers, got {rng_!r}") from None
+        raise SamplingError(f"{name} must be a (lo, hi) pair of numbers, got {rng_!r}") from None
     if math.isnan(lo) or math.isnan(hi):
-        raise ValueError(f"{name} must not contain NaN, got {rng_!r}")
+        raise SamplingError(f"{name} must not contain NaN, got {rng_!r}")
     if not lo < hi:
-        raise ValueError(f"{name} is empty ({lo} >= {hi}); pass (lo, hi) with lo < hi")
+        raise SamplingError(f"{name} is empty ({lo} >= {hi}); pass (lo, hi) with lo < hi")
     if lo < lo_min or hi > hi_max:
-        raise ValueError(f"{name} must lie within [{lo_min}, {hi_max}], got ({lo}, {hi})")
+        raise SamplingError(f"{name} must lie within [{lo_min}, {hi_max}], got ({lo}, {hi})")
     return lo, hi
 
 
@@ -269,12 +275,12 @@ def _check_categories(birads: str | Iterable[str] | None) -> tuple[str, ...]:
         return _CATEGORIES
     items = (birads,) if isinstance(birads, str) else tuple(birads)
     if not items:
-        raise ValueError("birads is empty; pass None (no conditioning), 'c', or e.g. ('c', 'd')")
+        raise SamplingError("birads is empty; pass None (no conditioning), 'c', or e.g. ('c', 'd')")
     cats = []
     for item in items:
         key = item.lower() if isinstance(item, str) else item
         if key not in BIRADS_VGF_BOUNDS:
-            raise ValueError(
+            raise SamplingError(
                 f"unknown BI-RADS category {item!r}; use one of 'a', 'b', 'c', 'd' "
                 "(or a tuple of them)"
             )
@@ -301,7 +307,7 @@ def _allowed_vgf_intervals(
         bounds = ", ".join(
             f"{c!r}: [{BIRADS_VGF_BOUNDS[c][0]}, {BIRADS_VGF_BOUNDS[c][1]})" for c in cats
         )
-        raise ValueError(
+        raise SamplingError(
             f"BI-RADS category bounds ({bounds}) do not intersect vgf_range {vgf_range}; "
             "widen vgf_range to overlap them (e.g. vgf_range=(0.01, 0.6) for 'a') "
             "or choose another category"
@@ -379,7 +385,7 @@ def draw_size_density_arrays(
     if isinstance(n, bool) or not isinstance(n, int | np.integer):
         raise TypeError(f"n must be an int or None, got {type(n).__name__}")
     if n < 1:
-        raise ValueError(f"n must be >= 1, got {n}; pass n=None for a single draw")
+        raise SamplingError(f"n must be >= 1, got {n}; pass n=None for a single draw")
     v_lo, v_hi = _check_range("volume_range_ml", volume_range_ml, 0.0, math.inf)
     g_range = _check_range("vgf_range", vgf_range, 0.0, 1.0)
     cats = _check_categories(birads)
@@ -396,7 +402,7 @@ def draw_size_density_arrays(
     z_bounds = [(to_z(lo), to_z(hi)) for lo, hi in pieces]
     log_masses = np.array([_log_mass(a, b) for a, b in z_bounds])
     if not np.isfinite(log_masses.max()):
-        raise ValueError(
+        raise SamplingError(
             f"vgf_range {g_range} (within categories {cats}) has no probability under the "
             "model; widen it towards the population median (~0.16)"
         )
@@ -430,7 +436,7 @@ def draw_size_density_arrays(
         have += int(ok.sum())
         attempts += batch
         if attempts >= _PROBE_ATTEMPTS and have < _MIN_ACCEPTANCE * attempts:
-            raise ValueError(
+            raise SamplingError(
                 f"volume_range_ml ({v_lo}, {v_hi}) x vgf_range {g_range} (categories {cats}) "
                 f"holds a negligible share of the model ({have} of {attempts} draws accepted); "
                 "widen the ranges or choose a category consistent with the volume range"
@@ -540,7 +546,7 @@ def population_summary(draws: SizeDensity | Iterable[SizeDensity]) -> dict:
     """
     items = [draws] if isinstance(draws, SizeDensity) else list(draws)
     if not items:
-        raise ValueError("population_summary needs at least one draw, got an empty cohort")
+        raise SamplingError("population_summary needs at least one draw, got an empty cohort")
     vol = np.array([d.volume_ml for d in items], dtype=float)
     g = np.array([d.glandular_fraction for d in items], dtype=float)
     counts = dict.fromkeys(_CATEGORIES, 0)

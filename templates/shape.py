@@ -12,9 +12,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from phantomgen.core.errors import PhantomgenError
 from phantomgen.core.phantom import mesh_volume
 
 from .correspond import chest_wall_vertices, landmark_indices
+
+
+class ShapeError(PhantomgenError):
+    """Shape-space coefficients or meshes that cannot be used."""
 
 
 @dataclass(frozen=True)
@@ -59,11 +64,11 @@ class ShapeSpace:
         c = np.zeros(self.n_modes)
         given = np.atleast_1d(np.asarray(coords, dtype=np.float64))
         if given.size > self.n_modes:
-            raise ValueError(
+            raise ShapeError(
                 f"{given.size} shape coordinates given; this library has {self.n_modes} modes"
             )
         if not np.all(np.isfinite(given)):
-            raise ValueError(f"shape coordinates must be finite, got {given.tolist()}")
+            raise ShapeError(f"shape coordinates must be finite, got {given.tolist()}")
         c[: given.size] = given
         return self.mean + np.tensordot(c * self.sigma, self.modes, axes=1)
 
@@ -113,7 +118,7 @@ def shape_space(reference_vertices, reference_faces, corresponded, names) -> Sha
     shapes = np.stack([canonical(c, reference_faces, cw, lm)[0] for c in corresponded])  # (t, n, 3)
     t = len(shapes)
     if t < 2:
-        raise ValueError("a shape space needs at least two templates")
+        raise ShapeError("a shape space needs at least two templates")
     mean = shapes.mean(axis=0)
     dev = (shapes - mean).reshape(t, -1)
     _, s, vt = np.linalg.svd(dev, full_matrices=False)
@@ -154,13 +159,13 @@ def sized_shape(
         Vertices in mm, chest wall at x = 0, volume exactly ``volume_ml`` (to round-off).
     """
     if not volume_ml > 0:
-        raise ValueError(f"volume_ml must be positive, got {volume_ml}")
+        raise ShapeError(f"volume_ml must be positive, got {volume_ml}")
     v = np.asarray(shape, dtype=np.float64)
     s0 = float(np.cbrt(volume_ml * 1e3 / mesh_volume(v, faces)))
     v = v * s0
     if nipple_distance_mm is not None:
         if not nipple_distance_mm > 0:
-            raise ValueError(f"nipple_distance_mm must be positive, got {nipple_distance_mm}")
+            raise ShapeError(f"nipple_distance_mm must be positive, got {nipple_distance_mm}")
         a = float(nipple_distance_mm) / float(v[landmark_idx[0], 0])
         v = v * np.array([a, 1.0 / np.sqrt(a), 1.0 / np.sqrt(a)])
     return v

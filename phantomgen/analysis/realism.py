@@ -28,6 +28,11 @@ from pathlib import Path
 import numpy as np
 
 from phantomgen.core.atomic import atomic_write_json
+from phantomgen.core.errors import PhantomgenError
+
+
+class RealismError(PhantomgenError):
+    """An image or region that the realism measures cannot use."""
 
 #: Default fit band, cycles/mm: the mid frequencies dominated by anatomical structure, above the
 #: DC / ROI-size region and below the quantum-noise / MTF-dominated high end (docs/analysis.md).
@@ -86,7 +91,9 @@ def _square_stack(array, name: str):
     if a.ndim == 2:
         a = a[None]
     if a.ndim != 3 or a.shape[1] != a.shape[2]:
-        raise ValueError(f"{name} must be square, (N, N) or (k, N, N); got shape {np.shape(array)}")
+        raise RealismError(
+            f"{name} must be square, (N, N) or (k, N, N); got shape {np.shape(array)}"
+        )
     return a, stack
 
 
@@ -165,13 +172,13 @@ def radial_power_spectrum(
     a, stack = _square_stack(roi, "roi")
     n = a.shape[1]
     if n < 8:
-        raise ValueError(f"roi is {n} × {n} pixels; need at least 8 × 8")
+        raise RealismError(f"roi is {n} × {n} pixels; need at least 8 × 8")
     if not np.all(np.isfinite(a)):
-        raise ValueError(f"roi has {int(np.count_nonzero(~np.isfinite(a)))} non-finite pixels")
+        raise RealismError(f"roi has {int(np.count_nonzero(~np.isfinite(a)))} non-finite pixels")
     pixel_mm = _positive_float(pixel_mm, "pixel_mm")
     m = 1 << int(math.ceil(math.log2(2 * n))) if pad_to is None else int(pad_to)
     if m < n:
-        raise ValueError(f"pad_to = {m} is smaller than the ROI side {n}")
+        raise RealismError(f"pad_to = {m} is smaller than the ROI side {n}")
     w = radial_hamming_window(n) if window else np.ones((n, n))
     a = _detrend(a, w, detrend)
     spec = np.abs(np.fft.fft2(a * w, s=(m, m))) ** 2 * (pixel_mm**2 / np.sum(w**2))
@@ -190,7 +197,7 @@ def _detrend(a: np.ndarray, w: np.ndarray, how: str) -> np.ndarray:
         sw = np.sqrt(w.ravel())
         coef, *_ = np.linalg.lstsq((basis * sw).T, (a.reshape(a.shape[0], -1) * sw).T, rcond=None)
         return a - (coef.T @ basis).reshape(a.shape)
-    raise ValueError(f"detrend must be 'mean' or 'plane', got {how!r}")
+    raise RealismError(f"detrend must be 'mean' or 'plane', got {how!r}")
 
 
 def fit_power_law(
@@ -226,12 +233,12 @@ def fit_power_law(
     f = np.asarray(f, dtype=np.float64)
     P = np.asarray(P, dtype=np.float64)
     if f.shape != P.shape or f.ndim != 1:
-        raise ValueError(f"f and P must be 1-D of equal length, got {f.shape} and {P.shape}")
+        raise RealismError(f"f and P must be 1-D of equal length, got {f.shape} and {P.shape}")
     if not (0 < f_min < f_max):
-        raise ValueError(f"need 0 < f_min < f_max, got f_min = {f_min}, f_max = {f_max}")
+        raise RealismError(f"need 0 < f_min < f_max, got f_min = {f_min}, f_max = {f_max}")
     sel = (f >= f_min) & (f <= f_max) & (P > 0) & np.isfinite(P)
     if np.count_nonzero(sel) < 3:
-        raise ValueError(
+        raise RealismError(
             f"only {int(np.count_nonzero(sel))} spectrum points with P > 0 lie in the band "
             f"[{f_min:g}, {f_max:g}] cycles/mm (spectrum covers {f.min():.3g}–{f.max():.3g}); "
             "widen the band or check pixel_mm"
@@ -290,7 +297,7 @@ def nipple_position(mask: np.ndarray, chest_wall: str = "left") -> tuple[int, in
     elif chest_wall == "right":
         c = int(cols[0])
     else:
-        raise ValueError(f"chest_wall must be 'left' or 'right', got {chest_wall!r}")
+        raise RealismError(f"chest_wall must be 'left' or 'right', got {chest_wall!r}")
     rows = np.flatnonzero(mask[:, c])
     return int(rows[(len(rows) - 1) // 2]), c
 
@@ -344,17 +351,17 @@ def select_rois(
 
     shape = np.shape(image)
     if len(shape) != 2:
-        raise ValueError(f"image must be 2-D, got shape {shape}")
+        raise RealismError(f"image must be 2-D, got shape {shape}")
     mask = _as_mask(breast_mask)
     if mask.shape != shape:
-        raise ValueError(f"breast_mask shape {mask.shape} differs from image shape {shape}")
+        raise RealismError(f"breast_mask shape {mask.shape} differs from image shape {shape}")
     n = _positive_int(n, "n")
     size = _positive_int(size, "size", minimum=8)
     if size > min(shape):
-        raise ValueError(f"ROI size {size} is larger than the image {shape[0]} × {shape[1]}")
+        raise RealismError(f"ROI size {size} is larger than the image {shape[0]} × {shape[1]}")
     margin = size // 10 if margin_px is None else int(margin_px)
     if margin < 0:
-        raise ValueError(f"margin_px must be ≥ 0, got {margin}")
+        raise RealismError(f"margin_px must be ≥ 0, got {margin}")
     stride = max(1, size // 10) if stride is None else _positive_int(stride, "stride")
     nr, nc = (float(v) for v in nipple_rc)
 
@@ -379,7 +386,7 @@ def select_rois(
     inside = sat[rr + size, cc + size] - sat[rr, cc + size] - sat[rr + size, cc] + sat[rr, cc]
     ok = inside == size * size
     if not ok.any():
-        raise ValueError(
+        raise RealismError(
             f"no {size} × {size} ROI fits inside the breast mask with a {margin}-pixel margin "
             f"from the skin line (mask has {int(mask.sum())} pixels); use smaller ROIs, a "
             "smaller margin, or check the mask"
@@ -430,7 +437,7 @@ def breast_mask_from_image(image: np.ndarray, chest_wall: str = "left") -> np.nd
         return np.ones(img.shape, dtype=bool)
     hi = img > threshold_otsu(img)
     if chest_wall not in ("left", "right"):
-        raise ValueError(f"chest_wall must be 'left' or 'right', got {chest_wall!r}")
+        raise RealismError(f"chest_wall must be 'left' or 'right', got {chest_wall!r}")
     seed_rc = (img.shape[0] // 2, 0 if chest_wall == "left" else img.shape[1] - 1)
     cls = hi if hi[seed_rc] else ~hi
     labels, _ = ndimage.label(ndimage.binary_fill_holes(cls))
@@ -471,13 +478,13 @@ def noise_limited_f_max(
         The noise floor, ``P`` units.
     """
     if not ratio > 1.0:
-        raise ValueError(f"noise floor ratio must be > 1, got {ratio}")
+        raise RealismError(f"noise floor ratio must be > 1, got {ratio}")
     f = np.asarray(f, dtype=np.float64)
     P = np.asarray(P, dtype=np.float64)
     nyquist = 0.5 / pixel_mm
     top = (f >= NOISE_FLOOR_BAND[0] * nyquist) & (f <= NOISE_FLOOR_BAND[1] * nyquist)
     if not top.any():
-        raise ValueError("the spectrum has no rings near the Nyquist frequency to estimate noise")
+        raise RealismError("the spectrum has no rings near the Nyquist frequency to estimate noise")
     floor = float(np.median(P[top]))
     below = np.nonzero((f > f_min) & (P < ratio * floor))[0]
     return (float(f[below[0]]) if below.size else nyquist), floor
@@ -630,10 +637,10 @@ def analyze(
     pixel_mm = _positive_float(pixel_mm, "pixel_mm")
     roi_size = _positive_int(roi_size, "roi_size", minimum=8)
     if roi_size > min(img.shape):
-        raise ValueError(f"ROI size {roi_size} is larger than the image {img.shape}")
+        raise RealismError(f"ROI size {roi_size} is larger than the image {img.shape}")
     mask = breast_mask_from_image(img, chest_wall) if breast_mask is None else _as_mask(breast_mask)
     if mask.shape != img.shape:
-        raise ValueError(f"breast_mask shape {mask.shape} differs from image shape {img.shape}")
+        raise RealismError(f"breast_mask shape {mask.shape} differs from image shape {img.shape}")
     if nipple_rc is None:
         nipple_rc = nipple_position(mask, chest_wall)
     boxes = select_rois(
@@ -653,7 +660,7 @@ def analyze(
     lo = max(float(f_min), MIN_FUNDAMENTALS / (roi_size * pixel_mm))
     hi = min(float(f_max), 0.5 / pixel_mm)
     if not lo < hi:
-        raise ValueError(
+        raise RealismError(
             f"empty fit band: [{f_min:g}, {f_max:g}] cycles/mm limited to [{lo:.3g}, {hi:.3g}] "
             f"by the ROI ({roi_size} px × {pixel_mm:g} mm) and the Nyquist frequency"
         )
@@ -662,7 +669,7 @@ def analyze(
     if noise_limited:
         edge, floor = noise_limited_f_max(f, mean_p, pixel_mm, lo)
         if edge < 2.0 * lo:
-            raise ValueError(
+            raise RealismError(
                 f"the image is noise-dominated: its spectrum reaches {NOISE_FLOOR_RATIO:g} × the "
                 f"noise floor at {edge:.3g} cycles/mm, less than twice the lowest fitted "
                 f"frequency {lo:.3g}; use larger ROIs, a higher dose, or noise_limited=False"
@@ -805,7 +812,7 @@ def load_image(path) -> tuple[np.ndarray, float | None]:
     """
     path = Path(path)
     if not path.is_file():
-        raise ValueError(f"no such image file: {path}")
+        raise RealismError(f"no such image file: {path}")
     suffix = path.suffix.lower()
     pixel_mm = None
     if suffix == ".npy":
@@ -833,7 +840,7 @@ def load_image(path) -> tuple[np.ndarray, float | None]:
         if spacing is not None:
             pixel_mm = float(np.mean([float(s) for s in spacing]))
     else:
-        raise ValueError(
+        raise RealismError(
             f"unsupported image type {suffix!r} for {path.name}; use one of "
             + ", ".join(_IMAGE_SUFFIXES)
         )
@@ -841,9 +848,9 @@ def load_image(path) -> tuple[np.ndarray, float | None]:
     if img.ndim == 3 and 1 in img.shape:
         img = img.squeeze()
     if img.ndim != 2:
-        raise ValueError(f"{path.name}: expected a 2-D image, got shape {img.shape}")
+        raise RealismError(f"{path.name}: expected a 2-D image, got shape {img.shape}")
     if not np.issubdtype(img.dtype, np.number) or np.issubdtype(img.dtype, np.complexfloating):
-        raise ValueError(f"{path.name}: pixel type {img.dtype} is not real numeric")
+        raise RealismError(f"{path.name}: pixel type {img.dtype} is not real numeric")
     return img.astype(np.float64), pixel_mm
 
 
@@ -873,7 +880,7 @@ def analyze_file(path, pixel_mm: float | None = None, out_dir=None, **kwargs) ->
     elif file_mm is not None:
         mm, source = file_mm, "file"
     else:
-        raise ValueError(
+        raise RealismError(
             f"{Path(path).name} carries no pixel spacing; give it with --pixel-mm (e.g. 0.085)"
         )
     res = analyze(img, mm, **kwargs)
@@ -937,9 +944,9 @@ def _positive_int(v, name: str, minimum: int = 1) -> int:
     try:
         iv = int(v)
     except (TypeError, ValueError):
-        raise ValueError(f"{name} must be an integer, got {v!r}") from None
+        raise RealismError(f"{name} must be an integer, got {v!r}") from None
     if iv != v or iv < minimum:
-        raise ValueError(f"{name} must be an integer ≥ {minimum}, got {v!r}")
+        raise RealismError(f"{name} must be an integer ≥ {minimum}, got {v!r}")
     return iv
 
 
@@ -947,27 +954,27 @@ def _positive_float(v, name: str) -> float:
     try:
         fv = float(v)
     except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a number, got {v!r}") from None
+        raise RealismError(f"{name} must be a number, got {v!r}") from None
     if not (math.isfinite(fv) and fv > 0):
-        raise ValueError(f"{name} must be finite and > 0, got {v!r}")
+        raise RealismError(f"{name} must be finite and > 0, got {v!r}")
     return fv
 
 
 def _as_image(image) -> np.ndarray:
     img = np.asarray(image, dtype=np.float64)
     if img.ndim != 2:
-        raise ValueError(f"image must be 2-D, got shape {img.shape}")
+        raise RealismError(f"image must be 2-D, got shape {img.shape}")
     bad = ~np.isfinite(img)
     if bad.any():
-        raise ValueError(f"image has {int(bad.sum())} non-finite pixels (NaN or inf)")
+        raise RealismError(f"image has {int(bad.sum())} non-finite pixels (NaN or inf)")
     return img
 
 
 def _as_mask(mask) -> np.ndarray:
     m = np.asarray(mask)
     if m.ndim != 2:
-        raise ValueError(f"breast_mask must be 2-D, got shape {m.shape}")
+        raise RealismError(f"breast_mask must be 2-D, got shape {m.shape}")
     m = m.astype(bool)
     if not m.any():
-        raise ValueError("breast_mask is empty: no breast pixels")
+        raise RealismError("breast_mask is empty: no breast pixels")
     return m

@@ -45,6 +45,12 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
+from phantomgen.core.errors import PhantomgenError
+
+
+class CarryError(PhantomgenError):
+    """Points or fields that cannot be carried through the mesh."""
+
 __all__ = ["PointLocation", "carry_points", "locate_points", "tet_barycentric"]
 
 #: Points handled at once (bounds the (point, candidate) work arrays).
@@ -102,7 +108,7 @@ class PointLocation:
         dist = _readonly(self.distance_mm, np.float64)
         p = len(tet)
         if tet.shape != (p,) or bary.shape != (p, 4) or inside.shape != (p,) or dist.shape != (p,):
-            raise ValueError(
+            raise CarryError(
                 "PointLocation needs tet (p,), bary (p, 4), inside (p,), distance_mm (p,); got "
                 f"{tet.shape}, {bary.shape}, {inside.shape}, {dist.shape}"
             )
@@ -137,10 +143,10 @@ def _as_points(a, name: str, n: int | None = None, shape: str = "(p, 3)") -> np.
     a = np.asarray(a, dtype=np.float64)
     if a.ndim != 2 or a.shape[1] != 3 or (n is not None and len(a) != n):
         want = shape if n is None else f"({n}, 3)"
-        raise ValueError(f"{name} must be {want} float, got shape {a.shape}")
+        raise CarryError(f"{name} must be {want} float, got shape {a.shape}")
     bad = ~np.isfinite(a).all(axis=1)
     if bad.any():
-        raise ValueError(
+        raise CarryError(
             f"{name}: NaN or inf in {int(bad.sum())} rows (first: row "
             f"{int(np.flatnonzero(bad)[0])}); clean them first"
         )
@@ -152,14 +158,14 @@ def _as_mesh(nodes, tets) -> tuple[np.ndarray, np.ndarray]:
     nodes = _as_points(nodes, "nodes", shape="(n, 3)")
     t = np.asarray(tets)
     if t.ndim != 2 or t.shape[1] != 4 or len(t) == 0:
-        raise ValueError(f"tets must be (m, 4) with m >= 1, got shape {t.shape}")
+        raise CarryError(f"tets must be (m, 4) with m >= 1, got shape {t.shape}")
     if not np.issubdtype(t.dtype, np.integer):
-        raise ValueError(f"tets must be integer node ids, got dtype {t.dtype}")
+        raise CarryError(f"tets must be integer node ids, got dtype {t.dtype}")
     t = t.astype(np.int64, copy=False)
     bad = ((t < 0) | (t >= len(nodes))).any(axis=1)
     if bad.any():
         first = int(np.flatnonzero(bad)[0])
-        raise ValueError(
+        raise CarryError(
             f"{int(bad.sum())} tets reference node ids outside 0..{len(nodes) - 1} "
             f"(first: tet {first} = {t[first].tolist()})"
         )
@@ -180,7 +186,7 @@ def _edge_inverses(nodes: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray, np.
     extent = float(np.ptp(nodes, axis=0).max()) if len(nodes) else 0.0
     tiny = np.abs(det) <= _DEGENERATE_REL_DET * extent**3
     if tiny.any():
-        raise ValueError(
+        raise CarryError(
             f"{int(tiny.sum())} degenerate (zero-volume) tets, first "
             f"{np.flatnonzero(tiny)[:5].tolist()}; barycentric coordinates are undefined there"
         )
@@ -217,9 +223,9 @@ def tet_barycentric(nodes, tets, tet_ids, points) -> np.ndarray:
     points = _as_points(points, "points")
     ids = np.asarray(tet_ids)
     if ids.shape != (len(points),) or not np.issubdtype(ids.dtype, np.integer):
-        raise ValueError(f"tet_ids must be ({len(points)},) int, got {ids.shape} {ids.dtype}")
+        raise CarryError(f"tet_ids must be ({len(points)},) int, got {ids.shape} {ids.dtype}")
     if ((ids < 0) | (ids >= len(tets))).any():
-        raise ValueError(f"tet_ids must lie in 0..{len(tets) - 1}")
+        raise CarryError(f"tet_ids must lie in 0..{len(tets) - 1}")
     used, local = np.unique(ids, return_inverse=True)
     corner0, inv = _edge_inverses(nodes, tets[used])
     return _bary(corner0, inv, local.reshape(-1), points)
@@ -539,9 +545,9 @@ def locate_points(nodes, tets, points, *, tol: float = 1e-9, chunk: int = _CHUNK
     nodes, tets = _as_mesh(nodes, tets)
     points = _as_points(points, "points")
     if int(chunk) < 1:
-        raise ValueError(f"chunk must be a positive number of points, got {chunk!r}")
+        raise CarryError(f"chunk must be a positive number of points, got {chunk!r}")
     if not np.isfinite(tol) or tol < 0:
-        raise ValueError(f"tol must be a non-negative number, got {tol!r}")
+        raise CarryError(f"tol must be a non-negative number, got {tol!r}")
     chunk = int(chunk)
     corner0, inv = _edge_inverses(nodes, tets)
     centroids = nodes[tets].mean(axis=1)
@@ -607,9 +613,9 @@ def carry_points(
     if location is None:
         location = locate_points(nodes, tets, points)
     if len(location) != len(points):
-        raise ValueError(f"location has {len(location)} points, points has {len(points)}")
+        raise CarryError(f"location has {len(location)} points, points has {len(points)}")
     if len(points) and not ((location.tet >= 0) & (location.tet < len(tets))).all():
-        raise ValueError(f"location.tet must lie in 0..{len(tets) - 1}: it is for another mesh")
+        raise CarryError(f"location.tet must lie in 0..{len(tets) - 1}: it is for another mesh")
     corners = tets[location.tet]
     recon = _interpolate(location.bary, corners, nodes)
     # The reused coordinates must reproduce the points (else: other points or another mesh).
@@ -617,7 +623,7 @@ def carry_points(
     err = np.linalg.norm(recon - points, axis=1)
     bad = err > 1e-6 * (extent + location.distance_mm)
     if bad.any():
-        raise ValueError(
+        raise CarryError(
             f"location does not match these points and this mesh: {int(bad.sum())} points are "
             f"off by up to {err.max():.3g} mm; recompute it with locate_points"
         )

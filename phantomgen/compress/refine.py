@@ -19,6 +19,12 @@ from __future__ import annotations
 
 import numpy as np
 
+from phantomgen.core.errors import PhantomgenError
+
+
+class RefineError(PhantomgenError):
+    """A surface that cannot be refined as asked."""
+
 __all__ = ["refine_to_map", "split_edges", "unique_edges"]
 
 
@@ -69,7 +75,7 @@ def split_edges(
     edges, fe = unique_edges(f)
     mark = np.array(marked, bool)
     if mark.shape != (len(edges),):
-        raise ValueError(f"marked must have one flag per edge ({len(edges)}), got {mark.shape}")
+        raise RefineError(f"marked must have one flag per edge ({len(edges)}), got {mark.shape}")
     while True:  # closure: a face with two split edges gets its third split too
         two = mark[fe].sum(axis=1) == 2
         if not two.any():

@@ -31,11 +31,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from phantomgen.core.errors import PhantomgenError
 from phantomgen.core.phantom import SurfacePhantom, mesh_volume
 from phantomgen.core.version import __version__
 
 
-class CompressionError(ValueError):
+class CompressionError(PhantomgenError):
     """A compression request the breast cannot satisfy."""
 
 

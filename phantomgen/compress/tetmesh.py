@@ -42,6 +42,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from phantomgen.core.errors import PhantomgenError
 from phantomgen.core.meshcheck import surface_problems
 from phantomgen.core.phantom import mesh_volume
 
@@ -111,7 +112,7 @@ _FACES = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]])
 _OPPOSITE = np.array([[0, 5], [1, 4], [2, 3]])
 
 
-class TetMeshError(ValueError):
+class TetMeshError(PhantomgenError):
     """A surface that cannot be meshed, or a meshing request that cannot be met."""
 
 

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from phantomgen.core.errors import PhantomgenError
 from phantomgen.core.meshcheck import points_inside
 from phantomgen.core.phantom import LabelVolume, SurfacePhantom
 
@@ -39,7 +40,7 @@ _six[np.arange(6), _pairs[:, 1]] = _C
 _SAMPLES[11] = np.vstack([_SAMPLES[5], _six])
 
 
-class MechanicsError(ValueError):
+class MechanicsError(PhantomgenError):
     """A mechanics table or a tissue assignment that cannot be used."""
 
 

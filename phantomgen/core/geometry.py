@@ -14,8 +14,10 @@ from pathlib import Path
 
 import numpy as np
 
+from phantomgen.core.errors import PhantomgenError
 
-class GeometryError(ValueError):
+
+class GeometryError(PhantomgenError):
     """A view description is impossible (zero pixel size, non-unit axes ...)."""
 
 

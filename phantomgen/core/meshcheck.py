@@ -28,7 +28,12 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
+from phantomgen.core.errors import PhantomgenError
 from phantomgen.core.phantom import PhantomFormatError, Surface, SurfacePhantom
+
+
+class MeshCheckError(PhantomgenError):
+    """A mesh given to a check in a shape the check cannot read."""
 
 __all__ = [
     "nesting_problems",
@@ -61,9 +66,9 @@ def _as_mesh(vertices, faces) -> tuple[np.ndarray, np.ndarray]:
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)
     if v.ndim != 2 or v.shape[1] != 3:
-        raise ValueError(f"vertices must be (n, 3), got {v.shape}")
+        raise MeshCheckError(f"vertices must be (n, 3), got {v.shape}")
     if f.ndim != 2 or f.shape[1] != 3:
-        raise ValueError(f"faces must be (m, 3), got {f.shape}")
+        raise MeshCheckError(f"faces must be (m, 3), got {f.shape}")
     return v, f
 
 
@@ -392,7 +397,7 @@ def points_inside(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray) -
     v, f = _as_mesh(vertices, faces)
     q = np.asarray(points, dtype=np.float64)
     if q.ndim != 2 or q.shape[1] != 3:
-        raise ValueError(f"points must be (p, 3), got {q.shape}")
+        raise MeshCheckError(f"points must be (p, 3), got {q.shape}")
     if len(q) == 0 or len(f) == 0:
         return np.zeros(len(q), bool)
     return _winding_numbers(v, f, q) > 0.5

@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from phantomgen.core.atomic import atomic_write_bytes, atomic_write_json
+from phantomgen.core.errors import PhantomgenError
 from phantomgen.core.version import __version__
 
 FORMAT_NAME = "phantomgen-phantom"
@@ -61,7 +62,7 @@ def glandular_fraction(labels: np.ndarray) -> float:
     return float((counts * weights).sum() / n_breast) if n_breast else 0.0
 
 
-class PhantomFormatError(ValueError):
+class PhantomFormatError(PhantomgenError):
     """A phantom folder, surface file or label volume is malformed."""
 
 

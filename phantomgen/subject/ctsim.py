@@ -54,9 +54,14 @@ from pathlib import Path
 import numpy as np
 from scipy import ndimage, sparse
 
+from phantomgen.core.errors import PhantomgenError
 from phantomgen.core.phantom import LabelVolume
 from phantomgen.core.version import __version__
 from phantomgen.subject.ctvolume import CTVolume, write_ct
+
+
+class CTSimulationError(PhantomgenError):
+    """A breast-CT simulation setting that cannot be used."""
 
 __all__ = [
     "CTSimParams",
@@ -118,25 +123,27 @@ class CTSimParams:
     def __post_init__(self):
         sp = tuple(float(s) for s in self.spacing_mm)
         if len(sp) != 3 or not all(math.isfinite(s) and s > 0 for s in sp):
-            raise ValueError(f"spacing_mm must be 3 positive values, got {self.spacing_mm}")
+            raise CTSimulationError(f"spacing_mm must be 3 positive values, got {self.spacing_mm}")
         fw = tuple(float(s) for s in self.psf_fwhm_mm)
         if len(fw) != 3 or not all(math.isfinite(s) and s >= 0 for s in fw):
-            raise ValueError(f"psf_fwhm_mm must be 3 values >= 0, got {self.psf_fwhm_mm}")
+            raise CTSimulationError(f"psf_fwhm_mm must be 3 values >= 0, got {self.psf_fwhm_mm}")
         cc = tuple(float(c) for c in self.cupping_coeffs)
         if len(cc) != 2 or not all(math.isfinite(c) for c in cc):
-            raise ValueError(f"cupping_coeffs must be 2 finite values, got {self.cupping_coeffs}")
+            raise CTSimulationError(
+                f"cupping_coeffs must be 2 finite values, got {self.cupping_coeffs}"
+            )
         if self.cupping_scale not in ("breast", "slice"):
-            raise ValueError(
+            raise CTSimulationError(
                 f"cupping_scale must be 'breast' or 'slice', got {self.cupping_scale!r}"
             )
         if not self.cupping_x_edge > 0:
-            raise ValueError(f"cupping_x_edge must be positive, got {self.cupping_x_edge}")
+            raise CTSimulationError(f"cupping_x_edge must be positive, got {self.cupping_x_edge}")
         for name in ("noise_sigma_chest_wall", "noise_sigma_nipple"):
             if not getattr(self, name) >= 0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+                raise CTSimulationError(f"{name} must be >= 0, got {getattr(self, name)}")
         for name in ("air", "adipose", "glandular", "skin"):
             if not math.isfinite(getattr(self, name)):
-                raise ValueError(f"{name} must be finite, got {getattr(self, name)}")
+                raise CTSimulationError(f"{name} must be finite, got {getattr(self, name)}")
         object.__setattr__(self, "spacing_mm", sp)
         object.__setattr__(self, "psf_fwhm_mm", fw)
         object.__setattr__(self, "cupping_coeffs", cc)
@@ -330,7 +337,7 @@ def simulate_ct(
     present = np.unique(lab)
     unknown = [int(v) for v in present if int(v) not in known]
     if unknown:
-        raise ValueError(
+        raise CTSimulationError(
             f"label values {unknown} have no CT number; simulate_ct knows the seed classes "
             f"{sorted(known)}"
         )

@@ -44,6 +44,7 @@ from pathlib import Path
 import numpy as np
 
 from phantomgen.core.atomic import _json_default, _umask
+from phantomgen.core.errors import PhantomgenError
 from phantomgen.core.version import __version__
 
 __all__ = [
@@ -68,7 +69,7 @@ METADATA_KEY = "phantomgen"
 SLICE_GAP_RTOL = 0.01
 
 
-class CTFormatError(ValueError):
+class CTFormatError(PhantomgenError):
     """A CT file or DICOM folder is missing, malformed or not a single 3D volume."""
 
 

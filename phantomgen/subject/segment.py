@@ -71,8 +71,13 @@ from pathlib import Path
 import numpy as np
 from scipy import ndimage
 
+from phantomgen.core.errors import PhantomgenError
 from phantomgen.core.phantom import LabelVolume, SurfacePhantom
 from phantomgen.core.version import __version__
+
+
+class SegmentationError(PhantomgenError):
+    """A segmentation input or parameter that cannot be used."""
 
 __all__ = [
     "LADDER_ANGLES_DEG",
@@ -429,24 +434,28 @@ class SegmentParams:
 
     def __post_init__(self):
         if self.threshold_rule not in _RULES:
-            raise ValueError(f"threshold_rule must be one of {_RULES}, got {self.threshold_rule!r}")
+            raise SegmentationError(
+                f"threshold_rule must be one of {_RULES}, got {self.threshold_rule!r}"
+            )
         if self.scatter_method not in ("adipose_fit", "seed"):
-            raise ValueError(
+            raise SegmentationError(
                 f"scatter_method must be 'adipose_fit' or 'seed', got {self.scatter_method!r}"
             )
         if self.fgt_split not in ("quantile", "value", "level"):
-            raise ValueError(
+            raise SegmentationError(
                 f"fgt_split must be 'quantile', 'value' or 'level', got {self.fgt_split!r}"
             )
         if int(self.denoise_iterations) < 0:
-            raise ValueError(f"denoise_iterations must be >= 0, got {self.denoise_iterations}")
+            raise SegmentationError(
+                f"denoise_iterations must be >= 0, got {self.denoise_iterations}"
+            )
         lv = tuple(int(v) for v in self.fgt_segment_levels)
         if len(lv) != 4 or not all(3 <= v <= 5 for v in lv):
-            raise ValueError(f"fgt_segment_levels must be 4 labels in 3..5, got {lv}")
+            raise SegmentationError(f"fgt_segment_levels must be 4 labels in 3..5, got {lv}")
         object.__setattr__(self, "fgt_segment_levels", lv)
         for name in ("breast_opening_px", "skin_std_radius_px", "ladder_max_px"):
             if not getattr(self, name) >= 0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+                raise SegmentationError(f"{name} must be >= 0, got {getattr(self, name)}")
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -687,7 +696,7 @@ def roi_positions(
     r = int(roi_px)
     n0, n1, ns = b.shape
     if r < 1 or r > min(n0, n1):
-        raise ValueError(f"roi_px must be 1..{min(n0, n1)}, got {roi_px}")
+        raise SegmentationError(f"roi_px must be 1..{min(n0, n1)}, got {roi_px}")
     inner = _inplane_edt(b, sp) > margin_mm
     c = np.zeros((n0 + 1, n1 + 1, ns), dtype=np.int32)  # summed-area table per slice
     np.cumsum(inner, axis=0, dtype=np.int32, out=c[1:, 1:])
@@ -696,7 +705,7 @@ def roi_positions(
     fits = win == r * r
     good = np.flatnonzero(fits.any(axis=(0, 1)))
     if good.size < n_rois:
-        raise ValueError(
+        raise SegmentationError(
             f"only {good.size} slice(s) hold a {r} x {r} ROI {margin_mm:g} mm inside the "
             f"breast mask; need {n_rois}: pass a smaller roi_px, margin_mm or n_rois"
         )
@@ -790,7 +799,7 @@ def roi_noise_table(
     """
     its = [int(n) for n in iterations]
     if not its or min(its) < 0:
-        raise ValueError(f"iterations must be counts >= 0, got {iterations}")
+        raise SegmentationError(f"iterations must be counts >= 0, got {iterations}")
     rois = roi_positions(
         breast,
         n_rois=n_rois,
@@ -901,7 +910,7 @@ def breast_mask(
     cand = v >= prethreshold
     n_c = int(cand.sum())
     if n_c == 0:
-        raise ValueError(
+        raise SegmentationError(
             f"no voxel is at or above the breast pre-threshold {prethreshold:g} "
             f"(values span {float(v.min()):g}..{float(v.max()):g}); pass a lower "
             f"breast_prethreshold, or check the CT number scale (phantomgen expects HU + 10000)"
@@ -909,7 +918,7 @@ def breast_mask(
     sample = v[cand]
     sample = sample[:: max(1, sample.size // 4_000_000)]
     if float(sample.max()) - float(sample.min()) <= 0:
-        raise ValueError(
+        raise SegmentationError(
             f"the CT volume is constant above the pre-threshold (all {float(sample[0]):g}); "
             f"there is no air/tissue contrast to find a breast in"
         )
@@ -923,7 +932,7 @@ def breast_mask(
         del eroded
     lab, n = ndimage.label(m)
     if n == 0:
-        raise ValueError(
+        raise SegmentationError(
             f"no breast left after thresholding at {t:g} and opening with a disk of "
             f"{opening_px:g} seed pixels; the breast is smaller than the opening disk, "
             f"or the volume holds no breast: pass a smaller breast_opening_px"
@@ -1611,7 +1620,7 @@ def threshold_signal(
     n = np.bincount(s, minlength=ns).astype(np.float64)
     valid = n >= max(min_voxels, 0.02 * n.max())
     if not valid.any():
-        raise ValueError(
+        raise SegmentationError(
             "no slice has enough breast voxels for the histogram classifier "
             f"(need {min_voxels}); the breast mask is empty or tiny"
         )
@@ -1661,7 +1670,9 @@ def threshold_signal(
         raw = mode + k_sigma * sig
     elif rule == "adipose_fit":
         if adipose_level is None:
-            raise ValueError("rule 'adipose_fit' needs adipose_level (see adipose_cupping_fit)")
+            raise SegmentationError(
+                "rule 'adipose_fit' needs adipose_level (see adipose_cupping_fit)"
+            )
         a_lev = float(adipose_level)
         if adipose_sigma is None:
             sig = _lower_sigma(x - a_lev, s, ns)
@@ -1670,7 +1681,7 @@ def threshold_signal(
         g_lev = float(np.quantile(x[:: max(1, x.size // 4_000_000)], glandular_quantile))
         raw = a_lev + np.maximum(k_sigma * sig, fraction * max(g_lev - a_lev, 0.0))
     else:
-        raise ValueError(f"rule must be one of {_RULES}, got {rule!r}")
+        raise SegmentationError(f"rule must be one of {_RULES}, got {rule!r}")
     idx = np.arange(ns)
     raw_f = np.interp(idx, idx[valid], raw[valid])
     ma = _moving_average(raw_f, moving_average)
@@ -2262,7 +2273,7 @@ def fgt_levels(
         edges = lo + (hi - lo) * np.array([0.25, 0.5, 0.75])
     elif method == "level":
         if adipose_level is None or glandular_level is None or not glandular_level > adipose_level:
-            raise ValueError(
+            raise SegmentationError(
                 "fgt_split 'level' needs adipose and glandular levels with G > A "
                 f"(got A={adipose_level}, G={glandular_level}); use threshold_rule "
                 "'adipose_fit' or fgt_split 'quantile'"
@@ -2270,7 +2281,7 @@ def fgt_levels(
         a, g = float(adipose_level), float(glandular_level)
         edges = a + (g - a) * np.array([0.5, 0.5, 0.875])
     else:
-        raise ValueError(f"method must be 'quantile', 'value' or 'level', got {method!r}")
+        raise SegmentationError(f"method must be 'quantile', 'value' or 'level', got {method!r}")
     seg = np.searchsorted(edges, x, side="right")
     return lv[seg], [float(e) for e in edges]
 
@@ -2417,7 +2428,7 @@ def segment_volume(
     if slice_axis is None:
         slice_axis = ct.metadata.get("slice_axis") if isinstance(ct.metadata, dict) else None
     if slice_axis is None or int(slice_axis) not in (0, 1, 2):
-        raise ValueError(
+        raise SegmentationError(
             f"the CT volume names no slice axis (metadata['slice_axis'] = {slice_axis!r}); "
             f"pass slice_axis=0, 1 or 2: the array axis along which the scanner's slices "
             f"are stacked (0 for DICOM / ITK files, 2 for phantomgen.subject.ctsim volumes)"
@@ -2475,7 +2486,7 @@ def segment_volume(
     if p.denoise_iterations > 0 and n_iter == 0:
         n_iter = 1
     if float(np.ptp(v0)) == 0:
-        raise ValueError(
+        raise SegmentationError(
             f"the CT volume is constant (all {float(v0.flat[0]):g}); nothing to segment"
         )
     rough, _ = breast_mask(
@@ -2728,7 +2739,7 @@ def segment_volume(
     step("evaluation")
     if truth is not None:
         if slice_axis != 2 or flip:
-            raise ValueError(
+            raise SegmentationError(
                 "truth comparison needs a CT in the phantom frame (slice axis 2, chest wall "
                 "at the first slice), as phantomgen.subject.ctsim writes it"
             )
@@ -2856,7 +2867,7 @@ def segment_file(
     slice_axis = params.pop("slice_axis", None)
     unknown = set(params) - {f.name for f in dataclasses.fields(SegmentParams)}
     if unknown:
-        raise ValueError(
+        raise SegmentationError(
             f"unknown segmentation parameter(s) {sorted(unknown)}; known: "
             f"{[f.name for f in dataclasses.fields(SegmentParams)]}"
         )

@@ -43,6 +43,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
+from phantomgen.core.errors import PhantomgenError
 from phantomgen.core.meshcheck import (
     nesting_problems,
     points_inside,
@@ -74,7 +75,7 @@ SEED_LEVELS: tuple[Level, ...] = (
 )
 
 
-class SurfaceExtractionError(ValueError):
+class SurfaceExtractionError(PhantomgenError):
     """The surfaces could not be made closed, manifold and nested."""
 
 

@@ -51,8 +51,13 @@ from scipy import fft as sfft
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
+from phantomgen.core.errors import PhantomgenError
 from phantomgen.core.phantom import LabelVolume, SurfacePhantom, glandular_fraction
 from phantomgen.core.version import __version__
+
+
+class SynthesisError(PhantomgenError):
+    """A synthetic-subject parameter that cannot be used."""
 
 _MIN_VOLUME_ML = 20.0
 
@@ -169,14 +174,14 @@ class SubjectParams:
 
     def __post_init__(self):
         if not self.volume_ml >= _MIN_VOLUME_ML:
-            raise ValueError(f"volume_ml must be >= {_MIN_VOLUME_ML}, got {self.volume_ml}")
+            raise SynthesisError(f"volume_ml must be >= {_MIN_VOLUME_ML}, got {self.volume_ml}")
         if not 0.0 <= self.glandular_fraction <= 0.7:
-            raise ValueError(
+            raise SynthesisError(
                 f"glandular_fraction must be in [0, 0.7], got {self.glandular_fraction}"
             )
         fr = tuple(float(f) for f in self.fgt_level_fractions)
         if len(fr) != 3 or min(fr) < 0 or abs(sum(fr) - 1.0) > 1e-6:
-            raise ValueError(
+            raise SynthesisError(
                 f"fgt_level_fractions must be 3 non-negative values summing to 1: {fr}"
             )
         for name in (
@@ -189,7 +194,7 @@ class SubjectParams:
             "noise_outer_mm",
         ):
             if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+                raise SynthesisError(f"{name} must be positive, got {getattr(self, name)}")
         # Normalise containers so equal parameters compare (and hash) equal.
         object.__setattr__(self, "fgt_level_fractions", fr)
         object.__setattr__(self, "gland_offset", tuple(float(g) for g in self.gland_offset))
@@ -716,7 +721,7 @@ def synthesize(
     info : dict, only with ``return_info``
     """
     if not voxel_mm > 0:
-        raise ValueError(f"voxel_mm must be positive, got {voxel_mm}")
+        raise SynthesisError(f"voxel_mm must be positive, got {voxel_mm}")
     rng = np.random.default_rng(seed)
     rng_noise, rng_septa, rng_lobule = rng.spawn(3)
     shape, grid, mask, rho_rel, u, w = _fit_shape(params, voxel_mm)

@@ -50,6 +50,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from phantomgen.core.errors import PhantomgenError
+
+
+class DetectorError(PhantomgenError):
+    """A detector setting or input image that cannot be used."""
+
 __all__ = [
     "FOCAL_SPOT_MM",
     "SE_DENSITY_G_CM3",
@@ -99,14 +105,14 @@ _FWHM_TO_SIGMA = 1.0 / (2.0 * math.sqrt(2.0 * math.log(2.0)))
 def _positive(name, value):
     v = float(value)
     if not (math.isfinite(v) and v > 0):
-        raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+        raise DetectorError(f"{name} must be a finite number > 0, got {value!r}")
     return v
 
 
 def _nonneg(name, value):
     v = float(value)
     if not (math.isfinite(v) and v >= 0):
-        raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
+        raise DetectorError(f"{name} must be a finite number >= 0, got {value!r}")
     return v
 
 
@@ -166,26 +172,28 @@ class DetectorModel:
     def __post_init__(self):
         t = float(self.se_thickness_um)
         if not (math.isfinite(t) and t > 0):
-            raise ValueError(
+            raise DetectorError(
                 f"DetectorModel: se_thickness_um (a-Se thickness) must be > 0 µm, got {t!r}"
             )
         _positive("DetectorModel: ehp_energy_ev (W)", self.ehp_energy_ev)
         s = float(self.swank)
         if not (math.isfinite(s) and 0.0 < s <= 1.0):
-            raise ValueError(f"DetectorModel: swank factor must lie in (0, 1], got {s!r}")
+            raise DetectorError(f"DetectorModel: swank factor must lie in (0, 1], got {s!r}")
         _nonneg("DetectorModel: electronic_noise_e", self.electronic_noise_e)
         _positive("DetectorModel: pixel_mm", self.pixel_mm)
         f = float(self.fill_factor)
         if not (math.isfinite(f) and 0.0 < f <= 1.0):
-            raise ValueError(f"DetectorModel: fill_factor must lie in (0, 1], got {f!r}")
+            raise DetectorError(f"DetectorModel: fill_factor must lie in (0, 1], got {f!r}")
         _nonneg("DetectorModel: charge_spread_um", self.charge_spread_um)
         _positive("DetectorModel: density_g_cm3", self.density_g_cm3)
         _positive("DetectorModel: gain_adu_per_e", self.gain_adu_per_e)
         if not math.isfinite(float(self.offset_adu)):
-            raise ValueError(f"DetectorModel: offset_adu must be finite, got {self.offset_adu!r}")
+            raise DetectorError(
+                f"DetectorModel: offset_adu must be finite, got {self.offset_adu!r}"
+            )
         b = self.bits
         if isinstance(b, bool) or int(b) != b or not 8 <= int(b) <= 32:
-            raise ValueError(f"DetectorModel: bits must be an integer in 8..32, got {b!r}")
+            raise DetectorError(f"DetectorModel: bits must be an integer in 8..32, got {b!r}")
 
     @property
     def pixel_area_mm2(self) -> float:
@@ -199,9 +207,9 @@ class DetectorModel:
 def _energies(energies_kev) -> np.ndarray:
     e = np.asarray(energies_kev, dtype=np.float64)
     if e.ndim != 1 or e.size == 0:
-        raise ValueError(f"energies_kev must be a non-empty (k,) array, got shape {e.shape}")
+        raise DetectorError(f"energies_kev must be a non-empty (k,) array, got shape {e.shape}")
     if not np.all(np.isfinite(e)) or e.min() < 1.0 or e.max() > 800.0:
-        raise ValueError("energies_kev must be finite and within 1–800 keV (Elam tables)")
+        raise DetectorError("energies_kev must be finite and within 1–800 keV (Elam tables)")
     return e
 
 
@@ -341,12 +349,12 @@ def signal_moments(
     e = _energies(energies_kev)
     phi = np.asarray(fluence_per_mm2, dtype=np.float64)
     if phi.shape != e.shape:
-        raise ValueError(f"fluence_per_mm2 must have shape {e.shape}, got {phi.shape}")
+        raise DetectorError(f"fluence_per_mm2 must have shape {e.shape}, got {phi.shape}")
     if not np.all(np.isfinite(phi)) or np.any(phi < 0):
-        raise ValueError("fluence_per_mm2 must be finite and >= 0")
+        raise DetectorError("fluence_per_mm2 must be finite and >= 0")
     L = np.asarray(line_integrals)
     if L.ndim != 3 or L.shape[0] != e.size:
-        raise ValueError(
+        raise DetectorError(
             f"line_integrals must be (k, r, c) with k = {e.size} energies, got shape {L.shape}"
         )
     k, r, c = L.shape
@@ -362,12 +370,12 @@ def signal_moments(
         if not np.all(np.isfinite(chunk)):
             bad = int(np.flatnonzero(~np.isfinite(chunk).all(axis=1))[0]) + k0
             what = "transmission" if transmission else "line_integrals"
-            raise ValueError(
+            raise DetectorError(
                 f"{what} contains NaN or inf (first at energy index {bad}, {e[bad]:g} keV)"
             )
         if transmission:
             if np.any(chunk < 0):
-                raise ValueError("transmission must be >= 0")
+                raise DetectorError("transmission must be >= 0")
             t = chunk
         else:
             t = np.exp(-chunk)
@@ -376,9 +384,9 @@ def signal_moments(
     if fluence_scale is not None:
         s = np.asarray(fluence_scale, dtype=np.float64)
         if s.shape != (r, c):
-            raise ValueError(f"fluence_scale must have shape {(r, c)}, got {s.shape}")
+            raise DetectorError(f"fluence_scale must have shape {(r, c)}, got {s.shape}")
         if not np.all(np.isfinite(s)) or np.any(s < 0):
-            raise ValueError("fluence_scale must be finite and >= 0")
+            raise DetectorError("fluence_scale must be finite and >= 0")
         out = out * s
     return SignalMoments(*out)
 
@@ -436,9 +444,9 @@ def heel_factor(shape, pixel_mm, *, strength=0.2, axis=1, reference_mm=None) -> 
     p = _positive("pixel_mm", pixel_mm)
     s = float(strength)
     if not (math.isfinite(s) and 0.0 <= s < 1.0):
-        raise ValueError(f"heel strength must lie in [0, 1), got {strength!r}")
+        raise DetectorError(f"heel strength must lie in [0, 1), got {strength!r}")
     if axis not in (0, 1):
-        raise ValueError(f"axis must be 0 (rows) or 1 (columns), got {axis!r}")
+        raise DetectorError(f"axis must be 0 (rows) or 1 (columns), got {axis!r}")
     n = (rows, cols)[axis]
     u = np.arange(n) * p
     ref = u[-1] if reference_mm is None else _positive("reference_mm", reference_mm)
@@ -460,7 +468,7 @@ def focal_spot_sigma_mm(
     h = _nonneg("object_height_mm", object_height_mm)
     f = _nonneg("focal_spot_mm", focal_spot_mm)
     if h >= sid:
-        raise ValueError("object_height_mm must be below the source (< source_to_detector_mm)")
+        raise DetectorError("object_height_mm must be below the source (< source_to_detector_mm)")
     m = sid / (sid - h)
     return f * (m - 1.0) * _FWHM_TO_SIGMA
 
@@ -493,7 +501,7 @@ def detector_mtf(model: DetectorModel, freqs_per_mm) -> np.ndarray:
 def _sigma_pair(sigma_px):
     s = np.broadcast_to(np.asarray(sigma_px, dtype=np.float64), (2,))
     if not np.all(np.isfinite(s)) or np.any(s < 0):
-        raise ValueError(f"sigma must be finite and >= 0, got {sigma_px!r}")
+        raise DetectorError(f"sigma must be finite and >= 0, got {sigma_px!r}")
     return float(s[0]), float(s[1])
 
 
@@ -503,9 +511,9 @@ def _filter_fft(image, transfer_1d, pad, boundary):
 
     img = np.asarray(image, dtype=np.float64)
     if img.ndim != 2:
-        raise ValueError(f"image must be (r, c), got shape {img.shape}")
+        raise DetectorError(f"image must be (r, c), got shape {img.shape}")
     if boundary not in ("reflect", "periodic"):
-        raise ValueError(f"boundary must be 'reflect' or 'periodic', got {boundary!r}")
+        raise DetectorError(f"boundary must be 'reflect' or 'periodic', got {boundary!r}")
     pr, pc = (int(p) for p in pad) if boundary == "reflect" else (0, 0)
     work = np.pad(img, ((pr, pr), (pc, pc)), mode="symmetric") if pr or pc else img
     n0, n1 = work.shape
@@ -607,11 +615,11 @@ def add_noise(
     m = np.asarray(mean_e, dtype=np.float64)
     v = np.asarray(var_e, dtype=np.float64)
     if m.shape != v.shape:
-        raise ValueError(f"mean_e {m.shape} and var_e {v.shape} must have the same shape")
+        raise DetectorError(f"mean_e {m.shape} and var_e {v.shape} must have the same shape")
     if not (np.all(np.isfinite(m)) and np.all(np.isfinite(v))):
-        raise ValueError("mean_e and var_e must be finite (no NaN/inf)")
+        raise DetectorError("mean_e and var_e must be finite (no NaN/inf)")
     if np.any(m < 0) or np.any(v < 0):
-        raise ValueError("mean_e and var_e must be >= 0")
+        raise DetectorError("mean_e and var_e must be >= 0")
     thr = _nonneg("poisson_threshold", poisson_threshold)
     pos = (m > 0) & (v > 0)
     lam = np.zeros_like(m)
@@ -647,9 +655,13 @@ def spr_boone2000(thickness_mm, diameter_mm=None):
     t = np.asarray(thickness_mm, dtype=np.float64)
     d = np.asarray(150.0 if diameter_mm is None else diameter_mm, dtype=np.float64)
     if not (np.all(np.isfinite(t)) and np.all((t >= 20.0) & (t <= 80.0))):
-        raise ValueError(f"spr_boone2000: thickness must be within 20–80 mm, got {thickness_mm!r}")
+        raise DetectorError(
+            f"spr_boone2000: thickness must be within 20–80 mm, got {thickness_mm!r}"
+        )
     if not (np.all(np.isfinite(d)) and np.all((d >= 30.0) & (d <= 300.0))):
-        raise ValueError(f"spr_boone2000: diameter must be within 30–300 mm, got {diameter_mm!r}")
+        raise DetectorError(
+            f"spr_boone2000: diameter must be within 30–300 mm, got {diameter_mm!r}"
+        )
     a, b, c = -2.35452817439093, 22.3960980055927, 8.85064260299289
     spr = 1.0 / (a + b * (d / 10.0) ** -1.5 + c * (t / 10.0) ** -0.5)
     return float(spr) if spr.ndim == 0 else spr
@@ -674,11 +686,11 @@ def scatter_signal(
     """
     p = np.asarray(primary, dtype=np.float64)
     if p.ndim != 2 or not np.all(np.isfinite(p)) or np.any(p < 0):
-        raise ValueError("primary must be a finite, >= 0 (r, c) array")
+        raise DetectorError("primary must be a finite, >= 0 (r, c) array")
     s = _nonneg("spr", spr)
     msk = np.ones(p.shape, bool) if mask is None else np.asarray(mask, dtype=bool)
     if msk.shape != p.shape:
-        raise ValueError(f"mask must have shape {p.shape}, got {msk.shape}")
+        raise DetectorError(f"mask must have shape {p.shape}, got {msk.shape}")
     src = np.where(msk, p, 0.0)
     sigma_px = _positive("kernel_sigma_mm", kernel_sigma_mm) / _positive("pixel_mm", pixel_mm)
     blurred = np.clip(_wide_gaussian_blur(src, sigma_px, boundary), 0.0, None)
@@ -733,9 +745,9 @@ class Grid:
         for name in ("primary_transmission", "scatter_transmission"):
             v = float(getattr(self, name))
             if not (math.isfinite(v) and 0.0 <= v <= 1.0):
-                raise ValueError(f"Grid: {name} must lie in [0, 1], got {v!r}")
+                raise DetectorError(f"Grid: {name} must lie in [0, 1], got {v!r}")
         if self.scatter_transmission > self.primary_transmission:
-            raise ValueError("Grid: scatter_transmission must not exceed primary_transmission")
+            raise DetectorError("Grid: scatter_transmission must not exceed primary_transmission")
 
     def bucky_factor(self, spr) -> float:
         """Exposure increase to keep the detector signal: (1 + SPR) / (Tp + Ts · SPR)."""
@@ -846,7 +858,7 @@ def detect_from_moments(
     mean, var = p_e + s_e, pv + sv
     if noise:
         if rng is None:
-            raise ValueError("detect(noise=True) needs rng=np.random.default_rng(seed)")
+            raise DetectorError("detect(noise=True) needs rng=np.random.default_rng(seed)")
         image = add_noise(mean, var, model, rng)
     else:
         image = mean.copy()
@@ -857,7 +869,7 @@ def to_adu(signal_e, model: DetectorModel) -> np.ndarray:
     """Digitise: clip(round(signal · gain + offset), 0, 2**bits − 1) as uint16/uint32."""
     x = np.asarray(signal_e, dtype=np.float64)
     if not np.all(np.isfinite(x)):
-        raise ValueError("signal_e must be finite")
+        raise DetectorError("signal_e must be finite")
     top = 2 ** int(model.bits) - 1
     adu = np.clip(np.rint(x * model.gain_adu_per_e + model.offset_adu), 0, top)
     return adu.astype(np.uint16 if model.bits <= 16 else np.uint32)

@@ -70,7 +70,12 @@ from types import MappingProxyType
 
 import numpy as np
 
+from phantomgen.core.errors import PhantomgenError
 from phantomgen.xray.materials import Material, load_materials, mixture_by_weight
+
+
+class DosimetryError(PhantomgenError):
+    """A dose-conversion input outside what the table or model covers."""
 
 __all__ = [
     "DEFAULT_TABLE",
@@ -121,25 +126,27 @@ def _finite_float(what: str, value) -> float:
         raise TypeError(f"{what} must be a real number, got {type(value).__name__}")
     v = float(value)
     if not math.isfinite(v):
-        raise ValueError(f"{what} must be finite, got {v!r}")
+        raise DosimetryError(f"{what} must be finite, got {v!r}")
     return v
 
 
 def _check_fraction(value) -> float:
     g = _finite_float("glandular_fraction", value)
     if not 0.0 <= g <= 1.0:
-        raise ValueError(f"glandular_fraction must lie in [0, 1] (by weight), got {g!r}")
+        raise DosimetryError(f"glandular_fraction must lie in [0, 1] (by weight), got {g!r}")
     return g
 
 
 def _check_energies(energies_kev, lo: float, hi: float, what: str = "energies_kev") -> np.ndarray:
     e = np.atleast_1d(np.asarray(energies_kev, dtype=np.float64))
     if e.ndim != 1 or e.size == 0:
-        raise ValueError(f"{what} must be a scalar or non-empty (n,) array, got shape {e.shape}")
+        raise DosimetryError(
+            f"{what} must be a scalar or non-empty (n,) array, got shape {e.shape}"
+        )
     if not np.all(np.isfinite(e)):
-        raise ValueError(f"{what} must be finite (got NaN or inf)")
+        raise DosimetryError(f"{what} must be finite (got NaN or inf)")
     if e.min() < lo or e.max() > hi:
-        raise ValueError(
+        raise DosimetryError(
             f"{what} must lie within {lo:g}-{hi:g} keV, got {e.min():g} to {e.max():g} keV"
         )
     return e
@@ -565,9 +572,9 @@ def dgn_monoenergetic(
     g = _check_fraction(glandular_fraction)
     s_mm = _finite_float("skin_mm", skin_mm)
     if s_mm < 0:
-        raise ValueError(f"skin_mm must be >= 0, got {s_mm!r}")
+        raise DosimetryError(f"skin_mm must be >= 0, got {s_mm!r}")
     if not t_mm > 2.0 * s_mm or t_mm <= 0:
-        raise ValueError(
+        raise DosimetryError(
             f"thickness_mm must be positive and exceed twice skin_mm ({2 * s_mm:g} mm), "
             f"got {t_mm!r}"
         )
@@ -575,12 +582,12 @@ def dgn_monoenergetic(
         raise TypeError(f"radius_mm must be a real number, got {type(radius_mm).__name__}")
     r_mm = float(radius_mm)
     if math.isnan(r_mm) or not r_mm > s_mm:
-        raise ValueError(f"radius_mm must exceed skin_mm ({s_mm:g} mm) or be inf, got {r_mm!r}")
+        raise DosimetryError(f"radius_mm must exceed skin_mm ({s_mm:g} mm) or be inf, got {r_mm!r}")
     if isinstance(n_photons, bool) or not isinstance(n_photons, numbers.Integral) or n_photons < 2:
-        raise ValueError(f"n_photons must be an integer >= 2, got {n_photons!r}")
+        raise DosimetryError(f"n_photons must be an integer >= 2, got {n_photons!r}")
     n_photons = int(n_photons)
     if not isinstance(chunk_photons, numbers.Integral) or chunk_photons < 1:
-        raise ValueError(f"chunk_photons must be a positive integer, got {chunk_photons!r}")
+        raise DosimetryError(f"chunk_photons must be a positive integer, got {chunk_photons!r}")
 
     skin_m, interior_m, gland_m, adip_m = _breast_media(g, skin, adipose, glandular)
     med_s, med_i = _medium(skin_m), _medium(interior_m)
@@ -776,14 +783,14 @@ class DgnTable:
         for name in ("energies_kev", "thickness_mm", "glandular_fraction"):
             a = arrs[name]
             if a.ndim != 1 or a.size < 2 or np.any(np.diff(a) <= 0):
-                raise ValueError(f"DgnTable: {name} must be increasing with >= 2 entries")
+                raise DosimetryError(f"DgnTable: {name} must be increasing with >= 2 entries")
         if arrs["dgn"].shape != shape or arrs["dgn_sigma"].shape != shape:
-            raise ValueError(f"DgnTable: dgn and dgn_sigma must have shape {shape}")
+            raise DosimetryError(f"DgnTable: dgn and dgn_sigma must have shape {shape}")
         n = np.array(np.broadcast_to(self.n_photons, shape[:1]), dtype=np.int64)
         n.flags.writeable = False
         object.__setattr__(self, "n_photons", n)
         if not np.all(arrs["dgn"] > 0):
-            raise ValueError("DgnTable: dgn must be positive everywhere (log interpolation)")
+            raise DosimetryError("DgnTable: dgn must be positive everywhere (log interpolation)")
 
     @property
     def rel_sigma(self) -> np.ndarray:
@@ -795,12 +802,12 @@ class DgnTable:
         g = _check_fraction(glandular_fraction)
         tlo, thi = self.thickness_mm[0], self.thickness_mm[-1]
         if not tlo <= t <= thi:
-            raise ValueError(
+            raise DosimetryError(
                 f"thickness_mm={t:g} is outside the tabulated range {tlo:g}-{thi:g} mm"
             )
         glo, ghi = self.glandular_fraction[0], self.glandular_fraction[-1]
         if not glo <= g <= ghi:
-            raise ValueError(
+            raise DosimetryError(
                 f"glandular_fraction={g:g} is outside the tabulated range {glo:g}-{ghi:g}"
             )
         return t, g
@@ -887,9 +894,11 @@ def spectral_dgn(
     e = np.atleast_1d(np.asarray(spectrum_energies_kev, dtype=np.float64))
     phi = np.atleast_1d(np.asarray(fluence, dtype=np.float64))
     if e.ndim != 1 or e.shape != phi.shape or e.size == 0:
-        raise ValueError("spectral_dgn: energies and fluence must be (k,) arrays of equal shape")
+        raise DosimetryError(
+            "spectral_dgn: energies and fluence must be (k,) arrays of equal shape"
+        )
     if not (np.all(np.isfinite(e)) and np.all(np.isfinite(phi))) or np.any(phi < 0):
-        raise ValueError("spectral_dgn: energies must be finite and fluence finite and >= 0")
+        raise DosimetryError("spectral_dgn: energies must be finite and fluence finite and >= 0")
     tab._check_point(thickness_mm, glandular_fraction)
     from phantomgen.xray.spectra import muen_rho_air
 
@@ -900,10 +909,10 @@ def spectral_dgn(
     inside = (e >= lo) & (e <= hi)
     total = kerma.sum() + np.sum(phi[~ok_e] * e[~ok_e])  # (crude weight off the air table)
     if not total > 0:
-        raise ValueError("spectral_dgn: the spectrum has no air kerma")
+        raise DosimetryError("spectral_dgn: the spectrum has no air kerma")
     outside = 1.0 - kerma[inside].sum() / total
     if outside > MAX_KERMA_OUTSIDE:
-        raise ValueError(
+        raise DosimetryError(
             f"spectral_dgn: {outside:.3g} of the air kerma lies outside the tabulated energy "
             f"range {lo:g}-{hi:g} keV (at most {MAX_KERMA_OUTSIDE:g} allowed)"
         )
@@ -926,7 +935,7 @@ def mean_glandular_dose_mgy(
     """
     k = _finite_float("entrance_air_kerma_mgy", entrance_air_kerma_mgy)
     if k < 0:
-        raise ValueError(f"entrance_air_kerma_mgy must be >= 0, got {k!r}")
+        raise DosimetryError(f"entrance_air_kerma_mgy must be >= 0, got {k!r}")
     dgn = spectral_dgn(
         spectrum.energies_kev, spectrum.fluence, thickness_mm, glandular_fraction, table
     )
@@ -976,7 +985,7 @@ def breast_glandular_fraction_by_weight(phantom) -> float:
         mass += m
         gland += w * m
     if mass <= 0:
-        raise ValueError(
+        raise DosimetryError(
             "the phantom has no breast tissue for dosimetry: no surface of material "
             f"{sorted(GLANDULAR_WEIGHT_OF_MATERIAL)}; check the surfaces' materials"
         )

@@ -17,7 +17,12 @@ from pathlib import Path
 import numpy as np
 
 from phantomgen.core.atomic import atomic_write_bytes
+from phantomgen.core.errors import PhantomgenError
 from phantomgen.core.version import __version__
+
+
+class ImageWriteError(PhantomgenError):
+    """An image that cannot be written as asked."""
 
 DM_FOR_PROCESSING = "1.2.840.10008.5.1.4.1.1.1.2.1"
 DM_FOR_PRESENTATION = "1.2.840.10008.5.1.4.1.1.1.2"
@@ -89,9 +94,9 @@ class AcquisitionInfo:
 
     def __post_init__(self):
         if self.view not in _VIEW_CODES:
-            raise ValueError(f"view must be one of {sorted(_VIEW_CODES)}, got {self.view!r}")
+            raise ImageWriteError(f"view must be one of {sorted(_VIEW_CODES)}, got {self.view!r}")
         if self.laterality not in ("L", "R"):
-            raise ValueError(f"laterality must be 'L' or 'R', got {self.laterality!r}")
+            raise ImageWriteError(f"laterality must be 'L' or 'R', got {self.laterality!r}")
 
 
 def _uid(*parts) -> str:
@@ -139,7 +144,7 @@ def dicom_dataset(
 
     img = np.asarray(image)
     if img.ndim != 2 or img.dtype != np.uint16:
-        raise ValueError(f"image must be a 2D uint16 array, got {img.dtype} {img.shape}")
+        raise ImageWriteError(f"image must be a 2D uint16 array, got {img.dtype} {img.shape}")
     if projection:
         sop_class = (
             BREAST_PROJECTION_FOR_PROCESSING
@@ -237,7 +242,7 @@ def write_tiff16(path: str | Path, image: np.ndarray) -> Path:
 
     img = np.asarray(image)
     if img.dtype != np.uint16 or img.ndim != 2:
-        raise ValueError(f"write_tiff16 needs a 2D uint16 array, got {img.dtype} {img.shape}")
+        raise ImageWriteError(f"write_tiff16 needs a 2D uint16 array, got {img.dtype} {img.shape}")
     buf = io.BytesIO()
     Image.fromarray(np.ascontiguousarray(img)).save(buf, format="TIFF")
     return atomic_write_bytes(path, buf.getvalue())

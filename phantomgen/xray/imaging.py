@@ -30,6 +30,7 @@ from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 
+from phantomgen.core.errors import PhantomgenError
 from phantomgen.core.geometry import View, breast_views
 from phantomgen.core.phantom import SurfacePhantom
 from phantomgen.xray.detector import (
@@ -55,6 +56,10 @@ from phantomgen.xray.project import path_lengths
 from phantomgen.xray.spectra import PRESETS as SPECTRUM_PRESETS
 from phantomgen.xray.spectra import Spectrum, make_spectrum
 from phantomgen.xray.systems import ImagingSystem
+
+
+class ImagingError(PhantomgenError):
+    """An imaging request that cannot be carried out on this phantom or system."""
 
 
 @dataclass(frozen=True)
@@ -196,7 +201,7 @@ def aec_mas(
     × ``target_kerma_ugy``.  ``breast`` is the boolean (rows, cols) region.
     """
     if not breast.any():
-        raise ValueError("the breast does not project onto the detector; check the geometry")
+        raise ImagingError("the breast does not project onto the detector; check the geometry")
     per_mas = float(mean_e_per_mas[breast].mean())
     return target_kerma_ugy * unattenuated_e_per_ugy / per_mas
 
@@ -269,7 +274,7 @@ def simulate(
         seed and timings — JSON-able.
     """
     if mode not in ("dm", "dbt"):
-        raise ValueError(f"mode must be 'dm' or 'dbt', got {mode!r}")
+        raise ImagingError(f"mode must be 'dm' or 'dbt', got {mode!r}")
     report = progress or (lambda stage, done, total: None)
     t_start = time.perf_counter()
     rng = np.random.default_rng(settings.seed)

@@ -44,6 +44,8 @@ from types import MappingProxyType
 
 import numpy as np
 
+from phantomgen.core.errors import PhantomgenError
+
 __all__ = [
     "DEFAULT_TABLE",
     "ENERGY_RANGE_KEV",
@@ -78,7 +80,7 @@ _ELEMENTS = (
 _ELEMENT_SET = frozenset(_ELEMENTS)
 
 
-class MaterialTableError(ValueError):
+class MaterialTableError(PhantomgenError):
     """A material table (TOML) entry is malformed; the message names file, material, problem."""
 
 

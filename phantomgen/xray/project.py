@@ -35,13 +35,14 @@ from __future__ import annotations
 
 import numpy as np
 
+from phantomgen.core.errors import PhantomgenError
 from phantomgen.core.geometry import View
 
 # (a, b) corner pairs of the three triangle edges, in triangle order.
 _EDGES = ((0, 1), (1, 2), (2, 0))
 
 
-class ProjectionError(ValueError):
+class ProjectionError(PhantomgenError):
     """The mesh cannot be projected for this view (behind the source, not closed ...)."""
 
 

@@ -32,6 +32,12 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from phantomgen.core.errors import PhantomgenError
+
+
+class SpectrumError(PhantomgenError):
+    """An x-ray spectrum request that cannot be modelled."""
+
 __all__ = [
     "AL_DENSITY_G_CM3",
     "KVP_RANGE",
@@ -115,7 +121,7 @@ def muen_rho_air(energies_kev):
     e = np.asarray(energies_kev, dtype=float)
     table = np.asarray(MUEN_AIR_NIST)
     if np.any(e < table[0, 0]) or np.any(e > table[-1, 0]):
-        raise ValueError(
+        raise SpectrumError(
             f"muen_rho_air: energies must lie in {table[0, 0]}–{table[-1, 0]} keV (the tabulated "
             f"range); got {e.min():.3g}–{e.max():.3g} keV"
         )
@@ -163,10 +169,10 @@ def hvl_from_fluence(energies_kev, fluence, *, mu_per_mm=None, tol_mm=1e-7):
     w = np.asarray(fluence, dtype=float) * e * muen_rho_air(e)
     mu = _mu_al_per_mm(e) if mu_per_mm is None else np.asarray(mu_per_mm, dtype=float)
     if e.shape != w.shape or mu.shape != e.shape:
-        raise ValueError("energies_kev, fluence and mu_per_mm must all have shape (k,)")
+        raise SpectrumError("energies_kev, fluence and mu_per_mm must all have shape (k,)")
     k0 = w.sum()
     if not k0 > 0:
-        raise ValueError("hvl_from_fluence: the spectrum carries no air kerma")
+        raise SpectrumError("hvl_from_fluence: the spectrum carries no air kerma")
 
     def frac(t):
         return np.sum(w * np.exp(-mu * t)) / k0
@@ -214,30 +220,30 @@ class SpectrumSpec:
 
     def __post_init__(self):
         if self.target not in TARGETS:
-            raise ValueError(
+            raise SpectrumError(
                 f"SpectrumSpec: unknown target {self.target!r}; use one of {TARGETS} "
                 "(W for W/Rh, W/Ag, W/Al; Mo for Mo/Mo, Mo/Rh)"
             )
         if not isinstance(self.filter_material, str) or not self.filter_material:
-            raise ValueError(
+            raise SpectrumError(
                 f"SpectrumSpec: filter_material must be a material name such as 'Rh', 'Ag', "
                 f"'Mo' or 'Al'; got {self.filter_material!r}"
             )
         _check_mm("filter_mm", self.filter_mm)
         lo, hi = KVP_RANGE
         if not (_is_real(self.kvp) and lo <= self.kvp <= hi):
-            raise ValueError(
+            raise SpectrumError(
                 f"SpectrumSpec: kvp={self.kvp!r} is outside the mammography range {lo:g}–{hi:g} kV "
                 "(SpekPy models Mo/Rh anodes only up to 50 kV); pick e.g. kvp=28.0"
             )
         if not (_is_real(self.anode_angle_deg) and 0 < self.anode_angle_deg < 90):
-            raise ValueError(
+            raise SpectrumError(
                 f"SpectrumSpec: anode_angle_deg={self.anode_angle_deg!r} must be in (0, 90) deg; "
                 "mammography tubes use about 0–16 deg (SpekPy default 12)"
             )
         blo, bhi = BIN_RANGE_KEV
         if not (_is_real(self.bin_kev) and blo <= self.bin_kev <= bhi):
-            raise ValueError(
+            raise SpectrumError(
                 f"SpectrumSpec: bin_kev={self.bin_kev!r} must be within {blo}–{bhi} keV; use "
                 f"bin_kev=0.5 and rebin() to coarser bins if needed"
             )
@@ -245,7 +251,7 @@ class SpectrumSpec:
         if not isinstance(filters, tuple) or not all(
             isinstance(f, tuple) and len(f) == 2 and isinstance(f[0], str) for f in filters
         ):
-            raise ValueError(
+            raise SpectrumError(
                 "SpectrumSpec: extra_filters must be a tuple of (material, mm) tuples, e.g. "
                 f"(('Be', 0.5), ('PMMA', 2.5)); got {filters!r}"
             )
@@ -272,7 +278,7 @@ def _is_real(value):
 
 def _check_mm(what, value):
     if not (_is_real(value) and math.isfinite(value) and value >= 0):
-        raise ValueError(
+        raise SpectrumError(
             f"SpectrumSpec: {what} must be a finite thickness ≥ 0 in mm; got {value!r}"
         )
 
@@ -320,11 +326,11 @@ class Spectrum:
         e = np.array(self.energies_kev, dtype=float)
         f = np.array(self.fluence, dtype=float)
         if e.ndim != 1 or e.shape != f.shape or e.size == 0:
-            raise ValueError("Spectrum: energies_kev and fluence must be (k,) arrays, k ≥ 1")
+            raise SpectrumError("Spectrum: energies_kev and fluence must be (k,) arrays, k ≥ 1")
         if np.any(f < 0) or not np.all(np.isfinite(f)):
-            raise ValueError("Spectrum: fluence must be finite and ≥ 0")
+            raise SpectrumError("Spectrum: fluence must be finite and ≥ 0")
         if not self.distance_mm > 0:
-            raise ValueError(f"Spectrum: distance_mm must be > 0; got {self.distance_mm!r}")
+            raise SpectrumError(f"Spectrum: distance_mm must be > 0; got {self.distance_mm!r}")
         e.flags.writeable = False
         f.flags.writeable = False
         object.__setattr__(self, "energies_kev", e)
@@ -382,7 +388,7 @@ class Spectrum:
 def _positive(what, value):
     value = float(value)
     if not (math.isfinite(value) and value > 0):
-        raise ValueError(f"{what} must be a positive finite number of mm; got {value!r}")
+        raise SpectrumError(f"{what} must be a positive finite number of mm; got {value!r}")
     return value
 
 
@@ -398,9 +404,9 @@ def rebin_fluence(energies_kev, fluence, bin_kev, new_bin_kev):
     e = np.asarray(energies_kev, dtype=float)
     f = np.asarray(fluence, dtype=float)
     if e.ndim != 1 or e.shape != f.shape:
-        raise ValueError("rebin_fluence: energies_kev and fluence must both be (k,)")
+        raise SpectrumError("rebin_fluence: energies_kev and fluence must both be (k,)")
     if not new_bin_kev >= bin_kev * (1 - 1e-9):
-        raise ValueError(
+        raise SpectrumError(
             f"rebin_fluence: new_bin_kev={new_bin_kev} is finer than the current {bin_kev} keV; "
             "only coarsening preserves information — make the spectrum at the finer bin instead"
         )
@@ -453,7 +459,7 @@ def _make_spectrum_cached(spec):
         try:
             s.filter(material, mm)
         except Exception as exc:  # SpekPy raises a bare Exception for unknown materials
-            raise ValueError(
+            raise SpectrumError(
                 f"SpekPy does not know the filter material {material!r}; use an element symbol "
                 f"('Rh', 'Ag', 'Mo', 'Al', 'Be'), a SpekPy material name ('Perspex', 'Air') or "
                 f"one of {sorted(MATERIAL_ALIASES)}"
