@@ -25,7 +25,7 @@ def _progress_bar():
 
 
 def cmd_synth(args) -> int:
-    from phantomgen.core.phantom import write_phantom
+    from phantomgen.core.folder import write_phantom
     from phantomgen.subject.synth import SubjectParams, synthesize_phantom
 
     fixed = {"volume_ml": args.volume, "glandular_fraction": args.glandular}
@@ -75,7 +75,7 @@ def _fe_progress():
 def cmd_compress(args) -> int:
     from phantomgen.compress.simple import compress_simple
     from phantomgen.core.atomic import atomic_write_json
-    from phantomgen.core.phantom import read_phantom, write_phantom
+    from phantomgen.core.folder import read_phantom, write_phantom
 
     phantom = read_phantom(args.phantom)
     if (args.thickness is None) == (args.force is None):
@@ -122,7 +122,7 @@ def cmd_compress(args) -> int:
 def cmd_compare(args) -> int:
     from phantomgen.compress.fe import write_fe_compression
     from phantomgen.core.atomic import atomic_write_json
-    from phantomgen.core.phantom import read_phantom, write_phantom
+    from phantomgen.core.folder import read_phantom, write_phantom
     from phantomgen.pipeline.compare import compare_models, comparison_figure
 
     if (args.thickness is None) == (args.force is None):
@@ -168,8 +168,8 @@ def cmd_project(args) -> int:
     import numpy as np
 
     from phantomgen.core.atomic import atomic_save_npy
+    from phantomgen.core.folder import read_mesh
     from phantomgen.core.geometry import read_view
-    from phantomgen.core.phantom import read_mesh
     from phantomgen.xray.project import path_lengths
 
     vertices, faces = read_mesh(args.mesh)
@@ -233,7 +233,7 @@ def cmd_run(args) -> int:
 
 def cmd_morph(args) -> int:
     from phantomgen.core.atomic import atomic_write_json
-    from phantomgen.core.phantom import write_phantom
+    from phantomgen.core.folder import write_phantom
     from templates import MorphRequest, draw_size_density, load_library, morph
 
     volume, density, birads = args.volume, args.density, None
@@ -298,7 +298,7 @@ def cmd_templates(args) -> int:
 
 def cmd_image(args) -> int:
     from phantomgen.core.atomic import atomic_write_json
-    from phantomgen.core.phantom import read_phantom
+    from phantomgen.core.folder import read_phantom
     from phantomgen.core.version import __version__
     from phantomgen.xray.imaging import ExposureSettings, simulate, write_images
     from phantomgen.xray.systems import load_system
@@ -376,7 +376,7 @@ def cmd_segment(args) -> int:
 
 
 def cmd_validate(args) -> int:
-    from phantomgen.core.phantom import read_phantom
+    from phantomgen.core.folder import read_phantom
 
     phantom = read_phantom(args.phantom)
     for s in phantom.surfaces:

@@ -20,26 +20,26 @@ the VICTRE thickness of its density class that it can reach (60/55/45/35 mm), an
 per run the thickness reached, force, pressure, volume change, min J, inverted elements,
 surface validity and time.  ``--compare``: FE against the simple model on three breasts
 (the default and two morphs of other sizes and densities), the tables of docs/compression.md.
+
+Each record starts with the command line, a UTC timestamp and the environment
+(``benchmarks/_env.py``); ``"excluded"`` lists the grid's cases left out of its summary, with
+the reason (a subject that could not be built, a VICTRE thickness the breast does not exceed,
+a failed FE compression, ``--subjects`` under ``--source default``); empty otherwise.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import platform
 import resource
 import subprocess
 import sys
 import time
 
-# this folder holds benchmarks/fem.py, which would shadow the fem package
-_HERE = __import__("pathlib").Path(__file__).resolve().parent
-sys.path[:] = [p for p in sys.path if __import__("pathlib").Path(p or ".").resolve() != _HERE]
+import numpy as np
+from _env import record_header
 
-import numpy as np  # noqa: E402
-
-from phantomgen.core.atomic import atomic_write_json  # noqa: E402
-from phantomgen.core.version import __version__  # noqa: E402
+from phantomgen.core.atomic import atomic_write_json
 
 VICTRE = [(0.05, 60.0), (0.15, 55.0), (0.34, 45.0), (0.60, 35.0)]  # (gland fraction, mm)
 
@@ -144,11 +144,19 @@ def grid(subjects, source: str = "synth", seed: int = 1) -> dict:
     from phantomgen.subject.synth import SubjectParams, synthesize_phantom
     from templates import DEFAULT_REQUEST, MorphRequest, morph
 
+    excluded = []
     if source == "default":  # phantomgen run's subject
-        subjects = [(DEFAULT_REQUEST.volume_ml, DEFAULT_REQUEST.glandular_fraction)]
+        default = (DEFAULT_REQUEST.volume_ml, DEFAULT_REQUEST.glandular_fraction)
+        excluded += [
+            {"case": f"{v:g} mL / {g:.0%}", "reason": "--source default ignores --subjects"}
+            for v, g in subjects
+            if (v, g) != default
+        ]
+        subjects = [default]
     rows = []
     axis_mlo = np.array([0.0, np.sqrt(0.5), np.sqrt(0.5)])
     for vol, gf in subjects:
+        subject = f"{vol:g} mL / {gf:.0%}"
         g_class, t_victre = min(VICTRE, key=lambda c: abs(c[0] - gf))
         try:
             if source == "default":
@@ -162,6 +170,9 @@ def grid(subjects, source: str = "synth", seed: int = 1) -> dict:
             rows.append(
                 {"volume_ml": vol, "glandular_fraction": gf, "error": f"synth: {exc}"[:400]}
             )
+            excluded.append(
+                {"case": subject, "reason": f"subject not built ({source}): {exc}"[:400]}
+            )
             print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
             continue
         h_cc = float(np.ptp(ph.outer.vertices[:, 2]))
@@ -169,6 +180,14 @@ def grid(subjects, source: str = "synth", seed: int = 1) -> dict:
         cases = [("cc", 0.5 * h_cc, "50 %"), ("mlo", 0.5 * h_mlo, "50 %")]
         if t_victre < h_cc:
             cases.insert(1, ("cc", t_victre, f"VICTRE {g_class:.0%} class"))
+        else:
+            excluded.append(
+                {
+                    "case": f"{subject} cc VICTRE {g_class:.0%} class",
+                    "reason": f"VICTRE thickness {t_victre:g} mm not below the uncompressed"
+                    f" {h_cc:.1f} mm",
+                }
+            )
         for view, t, label in cases:
             r = _one(ph, FEOptions(thickness_mm=t, view=view))
             r.update(
@@ -194,9 +213,17 @@ def grid(subjects, source: str = "synth", seed: int = 1) -> dict:
                 "error",
             )
             print(json.dumps({k: r.get(k) for k in brief}), file=sys.stderr, flush=True)
+            if "error" in r:
+                excluded.append(
+                    {
+                        "case": f"{subject} {view} {label}",
+                        "reason": f"FE compression failed: {r['error']}"[:400],
+                    }
+                )
     ok = [r for r in rows if "error" not in r]
     return {
         "rows": rows,
+        "excluded": excluded,  # left out of the maxima and all_valid below
         "all_converged": len(ok) == len(rows),
         "max_thickness_error_mm": max(
             abs(r["thickness_reached_mm"] - r["target_thickness_mm"]) for r in ok
@@ -259,6 +286,7 @@ def main(argv=None) -> int:
     if args.child:
         print(json.dumps(_child()))
         return 0
+    header = record_header(argv, script=__file__)
     t0 = time.perf_counter()
     if args.grid:
         pairs = [tuple(float(x) for x in p.split(":")) for p in args.subjects.split(",")]
@@ -271,13 +299,9 @@ def main(argv=None) -> int:
         result = speed()
     doc = {
         "benchmark": "compression",
+        **header,
         "mode": "grid" if args.grid else "compare" if args.compare else "speed",
-        "environment": {
-            "phantomgen": __version__,
-            "python": platform.python_version(),
-            "machine": platform.machine(),
-            "cpus": __import__("os").cpu_count(),
-        },
+        "excluded": [],  # speed and compare run every case; grid() fills its own
         **result,
         "total_wall_s": time.perf_counter() - t0,
     }

@@ -8,7 +8,9 @@ Times ``phantomgen.xray.imaging.simulate`` + ``write_images`` for a DM image and
 25-view DBT sweep (Siemens Mammomat Inspiration preset; the field of view follows
 the compressed breast) of the default subject compressed to 50 mm, and reports the
 peak RSS.  Targets (imaging-chain issue): DM <= 15 s, sweep <= 300 s on one core.
-``--quick``: DM only, on a 1 mm-voxel subject (a smoke test).
+``--quick``: DM only, on a 1 mm-voxel subject (a smoke test; the sweep is listed under
+``"excluded"``).  The record starts with the command line, a UTC timestamp and the
+environment (``benchmarks/_env.py``).
 """
 
 from __future__ import annotations
@@ -27,22 +29,36 @@ import resource  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
 
+from _env import record_header  # noqa: E402
+
 from phantomgen.compress.simple import compress_simple  # noqa: E402
 from phantomgen.subject.synth import DEFAULT_SEED, default_subject_params, synthesize_phantom  # noqa: E402
 from phantomgen.xray.imaging import ExposureSettings, simulate, write_images  # noqa: E402
 from phantomgen.xray.systems import PRESETS  # noqa: E402
 
 
-def main() -> None:
+def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--out", default=None)
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
+    header = record_header(argv, script=__file__)
     voxel = 1.0 if args.quick else 0.5
     subject = synthesize_phantom(default_subject_params(), voxel_mm=voxel, seed=DEFAULT_SEED)
     phantom, _ = compress_simple(subject, 50.0, "cc")
     system = PRESETS["siemens-mammomat-inspiration"]
-    results = {"phantom_faces": sum(len(s.faces) for s in phantom.surfaces), "voxel_mm": voxel}
+    results = {
+        "benchmark": "imaging",
+        **header,
+        "quick": args.quick,
+        "excluded": (
+            [{"case": "dbt", "reason": "--quick: DM only (the 25-view sweep is not run)"}]
+            if args.quick
+            else []
+        ),
+        "phantom_faces": sum(len(s.faces) for s in phantom.surfaces),
+        "voxel_mm": voxel,
+    }
     for mode in ("dm",) if args.quick else ("dm", "dbt"):
         with tempfile.TemporaryDirectory() as tmp:
             t0 = time.perf_counter()

@@ -15,6 +15,11 @@ reports volume and glandular-fraction errors (label volume and surfaces), surfac
 and the warp's minimum Jacobian.  ``--diversity``: one volume and density at several shape
 coordinates; Hausdorff distances between the outer surfaces, and beta / FD of each one's
 simulated DM (simple compression to 50 mm, Siemens preset, default AEC).
+
+Each record starts with the command line, a UTC timestamp and the environment
+(``benchmarks/_env.py``); every mode runs all of its cases (``"excluded"`` is empty: a morph
+that fails stops the run, a surface set that fails validation stays in the grid's rows
+with ``"valid"`` its error).
 """
 
 from __future__ import annotations
@@ -22,7 +27,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import resource
 import subprocess
 import sys
@@ -32,9 +36,9 @@ for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_v, "1")
 
 import numpy as np  # noqa: E402
+from _env import record_header  # noqa: E402
 
 from phantomgen.core.atomic import atomic_write_json  # noqa: E402
-from phantomgen.core.version import __version__  # noqa: E402
 
 
 def _peak_gb() -> float:
@@ -202,6 +206,7 @@ def main(argv=None) -> int:
     if args.child:
         print(json.dumps(_child(args.child, args.surfaces)))
         return 0
+    header = record_header(argv, script=__file__)
     if args.grid:
         doc = grid((200.0, 700.0, 2000.0), (0.05, 0.25, 0.6), (0, 1))
     elif args.diversity:
@@ -210,8 +215,9 @@ def main(argv=None) -> int:
         doc = speed()
     doc = {
         "benchmark": "morph",
-        "software": {"phantomgen": __version__, "python": platform.python_version()},
-        "machine": {"cpus": os.cpu_count(), "threads": 1, "platform": platform.platform()},
+        **header,
+        "mode": "grid" if args.grid else "diversity" if args.diversity else "speed",
+        "excluded": [],  # every mode runs all its cases (see the module docstring)
         **doc,
     }
     print(json.dumps(doc, indent=1))

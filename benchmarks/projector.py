@@ -62,6 +62,9 @@ is the largest difference over the rays where it is zero.
 
 ``--quick`` runs a small version (icosphere subdivisions 5, 200×200 / 300×150
 pixels, and a 2 mm-voxel phantom at reduced detector sizes) as a smoke test.
+``--cases`` runs a subset.  The record starts with the command line, a UTC timestamp and
+the environment (``benchmarks/_env.py``); ``"excluded"`` lists the cases not run (not
+selected, phantom unavailable) and the sweep views embree was not timed on, with the reason.
 ``--profile`` also prints a cProfile of ``path_lengths`` on the 3000×1500
 phantom CC view (the icosphere when the phantom is unavailable) to stderr.
 """
@@ -93,7 +96,6 @@ import cProfile
 import gc
 import io
 import json
-import platform
 import pstats
 import resource
 import subprocess
@@ -104,6 +106,7 @@ import tracemalloc
 from pathlib import Path
 
 import numpy as np
+from _env import record_header
 
 from phantomgen.core.geometry import SIEMENS_LIKE, View, breast_views
 from phantomgen.xray.project import path_lengths
@@ -466,44 +469,6 @@ def profile_case(meshes, view: View, top: int = 25) -> str:
     return buf.getvalue()
 
 
-def environment() -> dict:
-    import trimesh
-
-    try:
-        from importlib.metadata import version
-
-        embreex_version = version("embreex")
-    except Exception:
-        embreex_version = None
-    cpu = platform.processor()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    try:
-        git = subprocess.run(
-            ["git", "describe", "--always", "--dirty"],
-            cwd=Path(__file__).resolve().parent,
-            capture_output=True,
-            text=True,
-        ).stdout.strip()
-    except OSError:
-        git = None
-    return {
-        "phantomgen_git": git or None,
-        "python": platform.python_version(),
-        "numpy": np.__version__,
-        "trimesh": trimesh.__version__,
-        "embreex": embreex_version,
-        "cpu": cpu,
-        "pinned_core": _CORE,
-        "thread_env": {k: os.environ.get(k) for k in _THREAD_VARS},
-    }
-
-
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="small smoke-test version (< 30 s)")
@@ -525,7 +490,12 @@ def main(argv=None) -> int:
     if not selected <= {"icosphere", "phantom"}:
         ap.error(f"--cases: unknown {sorted(selected - {'icosphere', 'phantom'})}")
     t_start = time.perf_counter()
-    result: dict = {"benchmark": "projector", "quick": quick, "environment": environment()}
+    header = record_header(argv, script=__file__, packages=("trimesh", "embreex"))
+    header["environment"]["pinned_core"] = _CORE
+    result: dict = {"benchmark": "projector", **header, "quick": quick}
+    excluded: list[dict] = []
+    if "icosphere" not in selected:
+        excluded.append({"case": "icosphere", "reason": "not selected (--cases)"})
     cases: list[dict] = []
     with tempfile.TemporaryDirectory(prefix="bench_projector_") as tmpdir:
         tmp = Path(tmpdir)
@@ -561,6 +531,7 @@ def main(argv=None) -> int:
             }
         except Exception as exc:  # synth / surfaces missing or failing: report, go on
             result["phantom"] = {"skipped": f"phantom not available: {type(exc).__name__}: {exc}"}
+            excluded.append({"case": "phantom", "reason": result["phantom"]["skipped"]})
             print(f"phantom skipped: {exc!r}", file=sys.stderr)
         if ph is not None:
             ph_file = tmp / "phantom.npz"
@@ -584,18 +555,20 @@ def main(argv=None) -> int:
                 sweep = breast_views(SIEMENS_LIKE, bounds, shape=big)
                 sweep_views = [0, len(sweep) // 2, len(sweep) - 1]
             sh = sweep[0].shape
-            cases.append(
-                run_sweep(
-                    tmp,
-                    f"phantom_sweep_{len(sweep)}x{sh[0]}x{sh[1]}",
-                    ph_file,
-                    ph,
-                    sweep,
-                    sweep_views,
-                )
+            sweep_name = f"phantom_sweep_{len(sweep)}x{sh[0]}x{sh[1]}"
+            cases.append(run_sweep(tmp, sweep_name, ph_file, ph, sweep, sweep_views))
+            excluded.append(
+                {
+                    "case": sweep_name,
+                    "method": "embree",
+                    "views": [k for k in range(len(sweep)) if k not in sweep_views],
+                    "reason": f"embree timed and compared on views {sweep_views} only; its"
+                    " sweep time is extrapolated",
+                }
             )
             prof_target = (ph, cc)
 
+    result["excluded"] = excluded
     result["cases"] = cases
     by = {c["name"]: c for c in cases}
     ico_cases = [c for c in cases if c["name"].startswith("icosphere")]

@@ -21,6 +21,10 @@ only (the loaded CT, resident throughout, included) and ``ru_maxrss`` of the who
 worker (reading included).  The parent compares the labels with the truth.
 
     python benchmarks/segment.py --out benchmarks/results/segment.json
+
+The record starts with the command line, a UTC timestamp and the environment
+(``benchmarks/_env.py``; the load average after the run is added); the one volume is always
+run, so ``"excluded"`` is empty.
 """
 
 from __future__ import annotations
@@ -28,13 +32,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import subprocess
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
+from _env import record_header
 
 #: (name, volume mL, glandular fraction, shape/texture seed): the largest drawn shape of
 #: this seed whose 0.5 mm label grid fits 384 x 384 in (z, y)
@@ -169,9 +173,9 @@ def main(argv=None):
         return
     from phantomgen.core.atomic import atomic_write_json, json_dumps
     from phantomgen.core.phantom import LabelVolume
-    from phantomgen.core.version import __version__
     from phantomgen.subject.segment import evaluate, truth_on_grid
 
+    header = record_header(argv, script=__file__)
     cache = Path(args.cache)
     if args.rebuild or not (cache / "ct.json").exists() or not (cache / "ct.nii").exists():
         build = build_ct(cache)
@@ -180,6 +184,7 @@ def main(argv=None):
         build = json.loads((cache / "ct.json").read_text())
         build["built_now"] = False
     load0 = os.getloadavg()
+    header["environment"]["load_average_before"] = list(load0)
     cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", str(cache / "ct.nii")]
     cmd.append(str(cache))
     if args.surfaces:
@@ -187,7 +192,7 @@ def main(argv=None):
     t0 = time.perf_counter()
     subprocess.run(cmd, check=True)
     t_proc = time.perf_counter() - t0
-    load1 = os.getloadavg()
+    header["environment"]["load_average_after"] = list(os.getloadavg())
     w = json.loads((cache / "record.json").read_text())
     rec = w["record"]
     found = np.load(cache / "labels.npy")
@@ -201,16 +206,8 @@ def main(argv=None):
     peak_target = TARGET_BYTES / 2**20
     doc = {
         "benchmark": "segment",
-        "command": "python benchmarks/segment.py " + " ".join(argv or sys.argv[1:]),
-        "phantomgen": __version__,
-        "machine": {
-            "python": platform.python_version(),
-            "processor": platform.machine(),
-            "cpu_count": os.cpu_count(),
-            "load_average_before": list(load0),
-            "load_average_after": list(load1),
-            "note": "2-core machine shared with other jobs: wall times are inflated",
-        },
+        **header,
+        "excluded": [],  # one volume, always run
         "volume": build,
         "params": "SegmentParams() defaults" + ("" if args.surfaces else ", surfaces=False"),
         "timing_s": {

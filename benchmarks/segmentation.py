@@ -18,20 +18,22 @@ the breast mask of the raw CT (segment.breast_mask), mean +- sd of the ROI stand
 deviations; the same ROIs of the noise-free simulation give the texture alone.
 
     python benchmarks/segmentation.py --roi-noise --out /tmp/roi_noise.json
+
+Each record starts with the command line, a UTC timestamp and the environment
+(``benchmarks/_env.py``); ``"excluded"`` lists the subjects left out by ``--subjects``
+(and names it does not know), and the variants when ``--variants`` is not given.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import platform
-import sys
 import time
 
 import numpy as np
+from _env import record_header
 
 from phantomgen.core.atomic import atomic_write_json, json_dumps
-from phantomgen.core.version import __version__
 from phantomgen.subject.ctsim import CTSimParams, noise_sigma, simulate_ct
 from phantomgen.subject.segment import (
     SegmentParams,
@@ -179,6 +181,14 @@ def _true_cupping(ct):
     return [a * s * s, b * s, 0.0]
 
 
+def _excluded_subjects(names, reason: str) -> list[dict]:
+    """SUBJECTS not in ``names`` (with ``reason``), and names that are no subject."""
+    known = [s[0] for s in SUBJECTS]
+    out = [{"case": n, "reason": reason} for n in known if n not in names]
+    out += [{"case": n, "reason": "unknown subject name: not run"} for n in names if n not in known]
+    return out
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", help="write the JSON here too")
@@ -186,12 +196,19 @@ def main(argv=None):
     ap.add_argument("--variants", action="store_true", help="also run the variants")
     ap.add_argument("--roi-noise", action="store_true", help="only the seed's Table 2 (ROI noise)")
     args = ap.parse_args(argv)
+    header = record_header(argv, script=__file__)
     if args.roi_noise:
         names = args.subjects or ["medium"]
+        why = "not in --subjects" if args.subjects else "--roi-noise runs 'medium' by default"
         doc = {
             "benchmark": "segmentation_roi_noise",
-            "command": "python benchmarks/segmentation.py " + " ".join(argv or sys.argv[1:]),
-            "phantomgen": __version__,
+            **header,
+            "excluded": _excluded_subjects(names, why)
+            + (
+                [{"case": "variants", "reason": "--variants is ignored with --roi-noise"}]
+                if args.variants
+                else []
+            ),
             "seed_table2": SEED_TABLE2,
             "seed_relative": [m / SEED_TABLE2["mean"][0] for m in SEED_TABLE2["mean"]],
             "subjects": [run_roi_noise(*s) for s in SUBJECTS if s[0] in names],
@@ -201,11 +218,13 @@ def main(argv=None):
         print(json_dumps(doc))
         return
     subjects = [s for s in SUBJECTS if not args.subjects or s[0] in args.subjects]
+    excluded = _excluded_subjects(args.subjects or [s[0] for s in SUBJECTS], "not in --subjects")
+    if not args.variants:
+        excluded += [{"case": f"variant {v}", "reason": "--variants not given"} for v in VARIANTS]
     doc = {
         "benchmark": "segmentation",
-        "command": "python benchmarks/segmentation.py " + " ".join(argv or sys.argv[1:]),
-        "phantomgen": __version__,
-        "machine": {"python": platform.python_version(), "processor": platform.machine()},
+        **header,
+        "excluded": excluded,
         "acceptance": {"breast": 0.97, "skin": 0.80, "fgt": 0.85, "glandular_fraction_pp": 2.0},
         "subjects": [],
         "variants": [],

@@ -7,14 +7,13 @@ geometry (:mod:`phantomgen.core.geometry`) and the L-buffer projector
 (:mod:`phantomgen.xray.project`).
 """
 
+from phantomgen.core.folder import read_phantom, write_phantom
 from phantomgen.core.phantom import (
     SEED_LABELS,
     LabelVolume,
     PhantomFormatError,
     Surface,
     SurfacePhantom,
-    read_phantom,
-    write_phantom,
 )
 from phantomgen.core.version import __version__
 

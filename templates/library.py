@@ -28,6 +28,7 @@ import numpy as np
 
 from phantomgen.core.atomic import atomic_save_npy, atomic_write_bytes, atomic_write_json
 from phantomgen.core.errors import PhantomgenError
+from phantomgen.core.folder import ply_bytes, read_mesh, read_phantom, write_phantom
 from phantomgen.core.phantom import (
     GLANDULAR_WEIGHTS,
     LabelVolume,
@@ -36,10 +37,6 @@ from phantomgen.core.phantom import (
     SurfacePhantom,
     glandular_fraction,
     mesh_volume,
-    ply_bytes,
-    read_mesh,
-    read_phantom,
-    write_phantom,
 )
 from phantomgen.core.version import __version__
 
@@ -321,7 +318,7 @@ def read_subject(folder: str | Path) -> SurfacePhantom:
         entry = doc.get("label_volume")
         if not entry or doc.get("surfaces"):
             raise TemplateError(f"{folder}: {exc}") from exc
-        from phantomgen.core.phantom import _read_labels
+        from phantomgen.core.folder import _read_labels
 
         labels = _read_labels(folder / entry["file"], entry)
         return SurfacePhantom((), labels, doc.get("provenance", {}))

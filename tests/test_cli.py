@@ -7,8 +7,8 @@ import pytest
 import trimesh
 
 from cli import main
+from phantomgen.core.folder import read_phantom, write_phantom
 from phantomgen.core.geometry import View
-from phantomgen.core.phantom import read_phantom, write_phantom
 from phantomgen.xray.project import path_lengths
 
 

@@ -25,7 +25,8 @@ import time
 from pathlib import Path
 
 from phantomgen.core.atomic import atomic_write_json
-from phantomgen.core.phantom import SurfacePhantom, write_phantom
+from phantomgen.core.folder import write_phantom
+from phantomgen.core.phantom import SurfacePhantom
 from phantomgen.core.version import __version__
 from phantomgen.subject.ctsim import CTSimParams, simulate_ct
 from phantomgen.subject.segment import SegmentParams, segment_volume

@@ -13,8 +13,8 @@ import numpy as np
 import pydicom
 
 from phantomgen.analysis.realism import analyze, plot_analysis
+from phantomgen.core.folder import read_phantom
 from phantomgen.core.geometry import breast_views
-from phantomgen.core.phantom import read_phantom
 from phantomgen.xray.project import path_lengths
 from phantomgen.xray.systems import PRESETS
 

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pyvista as pv
 
-from phantomgen.core.phantom import read_phantom
+from phantomgen.core.folder import read_phantom
 
 pv.OFF_SCREEN = True
 phantom = read_phantom(sys.argv[1], validate=False)

@@ -41,7 +41,7 @@ from phantomgen.compress.tissue_mechanics import (
     material_ids,
     mixed_moduli,
 )
-from phantomgen.core.phantom import Surface, SurfacePhantom
+from phantomgen.core.phantom import CompressionState, Surface, SurfacePhantom
 from phantomgen.core.version import __version__
 
 G_MS2 = 9.81
@@ -882,7 +882,19 @@ def compress_fe(
         "target_thickness_mm": options.thickness_mm,
         "target_force_N": options.force_n,
     }
-    return FECompressionResult(SurfacePhantom(surfaces, None, provenance), record, mesh, res, base)
+    state = CompressionState(
+        model="fe",
+        view=options.view,
+        axis=tuple(axis),
+        support_mm=0.5 * (za[0] + za[1]) - 0.5 * target_t,
+        thickness_mm=target_t,
+        angle_deg=options.mlo_angle_deg if options.view.lower() == "mlo" else 0.0,
+        force_n=max(record["plate_force_N"], 0.0),
+        contact_area_mm2=record["contact_area_mm2"]["paddle"],
+    )
+    return FECompressionResult(
+        SurfacePhantom(surfaces, None, provenance, state), record, mesh, res, base
+    )
 
 
 def _force_control(
@@ -1081,7 +1093,7 @@ def write_fe_compression(result: FECompressionResult, folder: str | Path) -> Pat
     and stress), ``force_thickness.png``.
     """
     from phantomgen.core.atomic import atomic_write_json
-    from phantomgen.core.phantom import write_phantom
+    from phantomgen.core.folder import write_phantom
 
     out = Path(folder)
     write_phantom(result.phantom, out)

@@ -32,7 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from phantomgen.core.errors import PhantomgenError
-from phantomgen.core.phantom import SurfacePhantom, mesh_volume
+from phantomgen.core.phantom import CompressionState, SurfacePhantom, mesh_volume
 from phantomgen.core.version import __version__
 
 
@@ -217,4 +217,12 @@ def compress_simple(
     }
     provenance = dict(phantom.provenance)
     provenance["compression"] = {k: record[k] for k in ("model", "view", "target_thickness_mm")}
-    return SurfacePhantom(moved, None, provenance), record
+    state = CompressionState(
+        model="simple",
+        view=view,
+        axis=frame.axis,
+        support_mm=float(np.dot(info["support_plane"]["point_mm"], a)),
+        thickness_mm=float(thickness_mm),
+        angle_deg=float(mlo_angle_deg) if view.lower() == "mlo" else 0.0,
+    )
+    return SurfacePhantom(moved, None, provenance, state), record

@@ -1,15 +1,8 @@
-"""Core data: closed surfaces, label volumes and the surface phantom.
+"""Core data: closed surfaces, label volumes, the compressed state and the surface phantom.
 
-Everything here is plain data (frozen dataclasses over NumPy arrays) plus the
-on-disk format.  A phantom folder holds
-
-``phantom.json``
-    format name and version, units, the surfaces in nesting order (file,
-    material, parent), the optional label volume and provenance;
-``<surface>.ply``
-    one binary little-endian PLY per surface, vertices as float64 mm;
-``labels.nrrd`` (optional)
-    the label volume, uint8, gzip-encoded NRRD (opens in 3D Slicer / ParaView).
+Everything here is plain data (frozen dataclasses over NumPy arrays); the folder on
+disk (``phantom.json`` + one PLY per surface) is read and written by
+:mod:`phantomgen.core.folder`.
 
 Phantom frame (right-handed, mm): chest wall in the plane x = 0, nipple
 towards +x, y medial -> lateral, z inferior -> superior.
@@ -17,15 +10,12 @@ towards +x, y medial -> lateral, z inferior -> superior.
 
 from __future__ import annotations
 
-import json
-from dataclasses import dataclass, field
-from pathlib import Path
+import math
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from phantomgen.core.atomic import atomic_write_bytes, atomic_write_json
 from phantomgen.core.errors import PhantomgenError
-from phantomgen.core.version import __version__
 
 FORMAT_NAME = "phantomgen-phantom"
 FORMAT_VERSION = 1
@@ -177,6 +167,109 @@ class LabelVolume:
         return float(np.count_nonzero(self.labels == label)) * self.voxel_volume_mm3
 
 
+VIEWS = ("CC", "MLO")
+MODELS = ("fe", "simple")
+
+
+@dataclass(frozen=True)
+class CompressionState:
+    """How a compressed phantom sits between its paddles; imaging reads only this.
+
+    The support plate is the plane ``{x : axis · x = support_mm}``, the paddle the plane
+    ``{x : axis · x = support_mm + thickness_mm}``; the breast lies between them.
+
+    Parameters
+    ----------
+    model : {"fe", "simple"}
+        The compression model that produced the surfaces.
+    view : {"CC", "MLO"}
+        The mammographic view (the DICOM ViewPosition).
+    axis : (3,) float
+        Unit paddle normal in the phantom frame, pointing from the support to the paddle
+        (CC: +z; MLO: +z rotated about the nipple axis x by ``angle_deg``).
+    support_mm : float
+        Offset of the support plate along ``axis``, mm.
+    thickness_mm : float
+        Plate separation (the compressed breast thickness), mm.
+    angle_deg : float
+        Paddle rotation about x (0 for CC; the MLO angle, e.g. 45).
+    force_n : float or None
+        Paddle force, N (``None`` when the model has none: the simple model).
+    contact_area_mm2 : float or None
+        Breast–paddle contact area, mm² (``None`` when the model has none).
+    """
+
+    model: str
+    view: str
+    axis: tuple[float, float, float]
+    support_mm: float
+    thickness_mm: float
+    angle_deg: float = 0.0
+    force_n: float | None = None
+    contact_area_mm2: float | None = None
+
+    def __post_init__(self):
+        if self.model not in MODELS:
+            raise PhantomFormatError(
+                f"compression model must be one of {MODELS}, got {self.model!r}"
+            )
+        view = str(self.view).upper()
+        if view not in VIEWS:
+            raise PhantomFormatError(f"compression view must be one of {VIEWS}, got {self.view!r}")
+        try:
+            axis = np.asarray(self.axis, dtype=np.float64).reshape(3)
+        except (TypeError, ValueError) as exc:
+            raise PhantomFormatError(
+                f"compression axis must be 3 numbers, got {self.axis!r}"
+            ) from exc
+        norm = float(np.linalg.norm(axis))
+        if not np.isfinite(norm) or abs(norm - 1.0) > 1e-6:
+            raise PhantomFormatError(f"compression axis must be a unit vector, got {self.axis!r}")
+        for name in ("support_mm", "thickness_mm", "angle_deg"):
+            if not math.isfinite(float(getattr(self, name))):
+                raise PhantomFormatError(f"compression {name} must be finite")
+        if float(self.thickness_mm) <= 0:
+            raise PhantomFormatError(
+                f"compression thickness_mm must be positive, got {self.thickness_mm!r}"
+            )
+        for name in ("force_n", "contact_area_mm2"):
+            v = getattr(self, name)
+            if v is not None and not (math.isfinite(float(v)) and float(v) >= 0):
+                raise PhantomFormatError(
+                    f"compression {name} must be a non-negative number or null"
+                )
+        object.__setattr__(self, "view", view)
+        object.__setattr__(self, "axis", tuple(float(a) for a in axis))
+        for name in ("support_mm", "thickness_mm", "angle_deg"):
+            object.__setattr__(self, name, float(getattr(self, name)))
+        for name in ("force_n", "contact_area_mm2"):
+            v = getattr(self, name)
+            object.__setattr__(self, name, None if v is None else float(v))
+
+    @property
+    def paddle_mm(self) -> float:
+        """Offset of the paddle along ``axis``, mm."""
+        return self.support_mm + self.thickness_mm
+
+    def to_dict(self) -> dict:
+        """JSON-ready dict (the ``compression`` entry of ``phantom.json``)."""
+        return {**asdict(self), "axis": list(self.axis)}
+
+    @classmethod
+    def from_dict(cls, doc) -> CompressionState:
+        """Inverse of :meth:`to_dict`; a malformed entry raises :class:`PhantomFormatError`."""
+        if not isinstance(doc, dict):
+            raise PhantomFormatError(f"'compression' must be an object, got {type(doc).__name__}")
+        known = {f for f in cls.__dataclass_fields__}
+        unknown = set(doc) - known
+        if unknown:
+            raise PhantomFormatError(f"'compression' has unknown keys {sorted(unknown)}")
+        try:
+            return cls(**doc)
+        except TypeError as exc:
+            raise PhantomFormatError(f"'compression' entry: {exc}") from exc
+
+
 @dataclass(frozen=True)
 class SurfacePhantom:
     """Surfaces in nesting order (parents before children) plus provenance.
@@ -190,11 +283,14 @@ class SurfacePhantom:
     provenance : dict
         JSON-serialisable record of how the phantom was made (seeds,
         parameters, software version).
+    compression : CompressionState or None
+        The paddles it is compressed between; ``None`` for an uncompressed phantom.
     """
 
     surfaces: tuple[Surface, ...]
     label_volume: LabelVolume | None = None
     provenance: dict = field(default_factory=dict)
+    compression: CompressionState | None = None
 
     def __post_init__(self):
         object.__setattr__(self, "surfaces", tuple(self.surfaces))
@@ -221,205 +317,3 @@ class SurfacePhantom:
 
     def parent_material(self, s: Surface) -> str:
         return "air" if s.parent is None else self.surface(s.parent).material
-
-
-# --------------------------------------------------------------------------- PLY
-
-
-def ply_bytes(vertices: np.ndarray, faces: np.ndarray, comment: str = "") -> bytes:
-    """Binary little-endian PLY with float64 vertices and int32 faces (deterministic)."""
-    v = np.ascontiguousarray(vertices, dtype="<f8")
-    f = np.asarray(faces)
-    header = ["ply", "format binary_little_endian 1.0"]
-    if comment:
-        header.append(f"comment {comment}")
-    header += [
-        f"element vertex {len(v)}",
-        "property double x",
-        "property double y",
-        "property double z",
-        f"element face {len(f)}",
-        "property list uchar int vertex_indices",
-        "end_header",
-    ]
-    rec = np.empty(len(f), dtype=[("n", "u1"), ("i", "<i4", (3,))])
-    rec["n"] = 3
-    rec["i"] = f
-    return ("\n".join(header) + "\n").encode("ascii") + v.tobytes() + rec.tobytes()
-
-
-def read_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
-    """Read any triangle mesh trimesh understands (PLY, STL, OBJ, OFF ...) without repair.
-
-    Returns
-    -------
-    vertices : (n, 3) float64 ndarray
-    faces : (m, 3) int64 ndarray
-    """
-    import trimesh
-
-    path = Path(path)
-    if not path.is_file():
-        raise PhantomFormatError(f"{path}: mesh file not found")
-    try:
-        mesh = trimesh.load(path, process=False, force="mesh")
-    except Exception as exc:  # trimesh raises many types for corrupt files
-        raise PhantomFormatError(f"{path}: cannot read mesh ({exc})") from exc
-    v = np.asarray(mesh.vertices, dtype=np.float64)
-    f = np.asarray(mesh.faces, dtype=np.int64)
-    if len(f) == 0:
-        raise PhantomFormatError(f"{path}: mesh has no triangles")
-    return v, f
-
-
-def nrrd_bytes(volume: LabelVolume) -> bytes:
-    """The label volume as an attached-header, gzip-encoded NRRD (deterministic bytes).
-
-    NRRD axes run fastest first, so the axes are (x, y, z) with the array's C order
-    (z, y, x) as data order.  pynrrd's writer stamps the current time into the
-    header, hence this small writer; files read back with pynrrd, 3D Slicer, ITK.
-    The phantom frame is written as the NRRD/ITK "left-posterior-superior" space with
-    identity directions, as :func:`phantomgen.subject.ctvolume.write_ct` writes a simulated CT, so
-    the labels and the CT overlay in any viewer.
-    """
-    import gzip
-
-    dz, dy, dx = volume.spacing_mm
-    z0, y0, x0 = volume.origin_mm
-    nz, ny, nx = volume.labels.shape
-    header = (
-        "NRRD0004\n"
-        "# phantomgen label volume\n"
-        "type: uint8\n"
-        "dimension: 3\n"
-        "space: left-posterior-superior\n"
-        f"sizes: {nx} {ny} {nz}\n"
-        f"space directions: ({dx!r},0,0) (0,{dy!r},0) (0,0,{dz!r})\n"
-        "kinds: domain domain domain\n"
-        "encoding: gzip\n"
-        f"space origin: ({x0!r},{y0!r},{z0!r})\n"
-        "\n"
-    )
-    data = gzip.compress(np.ascontiguousarray(volume.labels).tobytes(), 6, mtime=0)
-    return header.encode("ascii") + data
-
-
-# --------------------------------------------------------------------------- folder I/O
-
-
-def write_phantom(phantom: SurfacePhantom, folder: str | Path) -> Path:
-    """Write a phantom folder; each file is written atomically, ``phantom.json`` last.
-
-    Returns the path of ``phantom.json``.
-    """
-    folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
-    entries = []
-    for s in phantom.surfaces:
-        fname = f"{s.name}.ply"
-        atomic_write_bytes(folder / fname, ply_bytes(s.vertices, s.faces, f"phantomgen {s.name}"))
-        entries.append({"name": s.name, "file": fname, "material": s.material, "parent": s.parent})
-    label_entry = None
-    if phantom.label_volume is not None:
-        lv = phantom.label_volume
-        atomic_write_bytes(folder / "labels.nrrd", nrrd_bytes(lv))
-        label_entry = {
-            "file": "labels.nrrd",
-            "labels": {str(k): v for k, v in sorted(lv.label_names.items())},
-            "spacing_mm_zyx": list(lv.spacing_mm),
-            "origin_mm_zyx": list(lv.origin_mm),
-        }
-    doc = {
-        "format": FORMAT_NAME,
-        "format_version": FORMAT_VERSION,
-        "units": "mm",
-        "frame": "chest wall at x=0, nipple +x, y medial->lateral, z inferior->superior",
-        "software": {"phantomgen": __version__},
-        "surfaces": entries,
-        "label_volume": label_entry,
-        "provenance": phantom.provenance,
-    }
-    atomic_write_json(folder / "phantom.json", doc)
-    return folder / "phantom.json"
-
-
-def read_phantom(path: str | Path, validate: bool = True) -> SurfacePhantom:
-    """Read a phantom folder (or its ``phantom.json``).
-
-    Parameters
-    ----------
-    path : str or Path
-        The folder or the ``phantom.json`` inside it.
-    validate : bool
-        Check every surface (closed, manifold, outward, not self-intersecting)
-        and the nesting (children inside parents).  A failure raises
-        :class:`PhantomFormatError` naming the file, the surface and the problem.
-    """
-    path = Path(path)
-    meta = path / "phantom.json" if path.is_dir() else path
-    folder = meta.parent
-    if not meta.is_file():
-        raise PhantomFormatError(f"{meta}: not found (expected a phantom folder with phantom.json)")
-    try:
-        doc = json.loads(meta.read_text())
-    except json.JSONDecodeError as exc:
-        raise PhantomFormatError(f"{meta}: not valid JSON ({exc})") from exc
-    if doc.get("format") != FORMAT_NAME:
-        raise PhantomFormatError(
-            f"{meta}: 'format' is {doc.get('format')!r}, expected {FORMAT_NAME!r}"
-        )
-    if int(doc.get("format_version", -1)) > FORMAT_VERSION:
-        raise PhantomFormatError(
-            f"{meta}: format_version {doc.get('format_version')} is newer than this phantomgen "
-            f"understands ({FORMAT_VERSION}); upgrade phantomgen"
-        )
-    if doc.get("units", "mm") != "mm":
-        raise PhantomFormatError(
-            f"{meta}: units {doc.get('units')!r}; phantomgen phantoms are in mm"
-        )
-    surfaces = []
-    for k, e in enumerate(doc.get("surfaces", [])):
-        try:
-            name, fname, material = e["name"], e["file"], e["material"]
-        except (KeyError, TypeError) as exc:
-            raise PhantomFormatError(f"{meta}: surfaces[{k}] lacks {exc}") from exc
-        v, f = read_mesh(folder / fname)
-        try:
-            surfaces.append(Surface(name, v, f, material, e.get("parent")))
-        except PhantomFormatError as exc:
-            raise PhantomFormatError(f"{folder / fname}: {exc}") from exc
-    if not surfaces:
-        raise PhantomFormatError(f"{meta}: lists no surfaces")
-    label_volume = None
-    le = doc.get("label_volume")
-    if le:
-        label_volume = _read_labels(folder / le["file"], le)
-    try:
-        phantom = SurfacePhantom(tuple(surfaces), label_volume, doc.get("provenance", {}))
-    except PhantomFormatError as exc:
-        raise PhantomFormatError(f"{meta}: {exc}") from exc
-    if validate:
-        from phantomgen.core.meshcheck import validate_phantom
-
-        validate_phantom(phantom, source=folder)
-    return phantom
-
-
-def _read_labels(path: Path, entry: dict) -> LabelVolume:
-    import nrrd
-
-    if not path.is_file():
-        raise PhantomFormatError(f"{path}: label volume listed in phantom.json but missing")
-    try:
-        data, header = nrrd.read(str(path), index_order="F")
-    except Exception as exc:
-        raise PhantomFormatError(f"{path}: cannot read label volume ({exc})") from exc
-    if data.ndim != 3:
-        raise PhantomFormatError(f"{path}: label volume must be 3D, got {data.ndim}D")
-    names = {int(k): v for k, v in entry.get("labels", {}).items()} or dict(SEED_LABELS)
-    return LabelVolume(
-        np.ascontiguousarray(data.transpose(2, 1, 0)),
-        tuple(entry["spacing_mm_zyx"]),
-        tuple(entry["origin_mm_zyx"]),
-        names,
-    )

@@ -20,8 +20,9 @@ import numpy as np
 
 from phantomgen.compress.simple import compress_simple
 from phantomgen.core.atomic import atomic_write_bytes, atomic_write_json, json_dumps, npz_bytes
+from phantomgen.core.folder import read_phantom, write_phantom
 from phantomgen.core.geometry import SIEMENS_LIKE, SystemGeometry, View, breast_views
-from phantomgen.core.phantom import SurfacePhantom, read_phantom, write_phantom
+from phantomgen.core.phantom import SurfacePhantom
 from phantomgen.core.version import __version__
 from phantomgen.xray.project import path_lengths
 from phantomgen.xray.systems import PRESETS as SYSTEM_PRESETS

@@ -415,7 +415,8 @@ def simulate_ct_file(
     (its own seed and parameters) is copied into the CT metadata under ``"subject"``.
     Returns the path written.
     """
-    from phantomgen.core.phantom import PhantomFormatError, read_phantom
+    from phantomgen.core.folder import read_phantom
+    from phantomgen.core.phantom import PhantomFormatError
 
     phantom = read_phantom(subject_folder, validate=False)
     if phantom.label_volume is None:

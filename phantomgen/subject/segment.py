@@ -2823,7 +2823,8 @@ def _loop_subdivide(surfaces, iterations: int):
 def _read_truth(truth) -> LabelVolume | None:
     if truth is None or isinstance(truth, LabelVolume):
         return truth
-    from phantomgen.core.phantom import PhantomFormatError, read_phantom
+    from phantomgen.core.folder import read_phantom
+    from phantomgen.core.phantom import PhantomFormatError
 
     ph = read_phantom(truth, validate=False)
     if ph.label_volume is None:
@@ -2846,7 +2847,7 @@ def segment_file(
     ct_path : str or Path
         Anything :func:`phantomgen.subject.ctvolume.read_ct` reads.
     out_folder : str or Path
-        Written with :func:`phantomgen.core.phantom.write_phantom` (labels, surfaces,
+        Written with :func:`phantomgen.core.folder.write_phantom` (labels, surfaces,
         provenance) plus ``segmentation.json`` (atomic).
     truth : str, Path or LabelVolume, optional
         A phantom folder with a label volume (e.g. the ``phantomgen synth`` subject
@@ -2861,7 +2862,7 @@ def segment_file(
         The ``segmentation.json`` record.
     """
     from phantomgen.core.atomic import atomic_write_json
-    from phantomgen.core.phantom import write_phantom
+    from phantomgen.core.folder import write_phantom
     from phantomgen.subject.ctvolume import read_ct
 
     slice_axis = params.pop("slice_axis", None)

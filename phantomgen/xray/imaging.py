@@ -1,7 +1,8 @@
 """The imaging chain: path lengths -> polyenergetic primary -> a-Se detector -> images.
 
-For each view of a compressed phantom (CC frame: compression along z, breast
-support at the lowest point):
+For each view of a compressed phantom — placed by its compressed state
+(:class:`~phantomgen.core.phantom.CompressionState`: the paddle normal becomes the
+detector normal, the support plate lies on the detector; CC and MLO alike):
 
 1. per-surface path lengths ``L_s`` (:func:`phantomgen.xray.project.path_lengths`);
 2. line integrals ``Σ_s Δμ_s(E) L_s`` per energy bin (:mod:`phantomgen.xray.materials`),
@@ -219,7 +220,7 @@ def glandular_dose(
     table = load_dgn_table()
     record = {
         "glandular_fraction_by_weight": g,
-        "dgn_table": "phantomgen/data/dgn_table.npz (own Monte Carlo, docs/dosimetry.md)",
+        "dgn_table": "phantomgen/xray/data/dgn_table.npz (own Monte Carlo, docs/dosimetry.md)",
         "dgn_mgy_per_mgy": None,
         "mean_glandular_dose_mgy": None,
         "note": "",
@@ -248,30 +249,117 @@ def presentation_image(raw_e: np.ndarray, flat_e, breast: np.ndarray) -> np.ndar
     return np.rint(display * 4095).astype(np.uint16)
 
 
+def imaging_frame(phantom: SurfacePhantom) -> tuple[SurfacePhantom, np.ndarray]:
+    """The compressed phantom in the detector frame, and its bounds between the plates.
+
+    A rotation about the nipple axis x takes the paddle normal of the phantom's
+    :class:`~phantomgen.core.phantom.CompressionState` to +z (identity for CC; −θ about x
+    for an MLO at θ), so the support plate is the plane z = ``support_mm`` and the paddle
+    z = ``support_mm + thickness_mm``: the detector is parallel to the paddles, as on a
+    mammography unit.
+
+    Parameters
+    ----------
+    phantom : SurfacePhantom
+        A compressed phantom (``phantom.compression`` set).
+
+    Returns
+    -------
+    placed : SurfacePhantom
+        Same surfaces, rotated; same compressed state with ``axis`` = (0, 0, 1).
+    bounds : (2, 3) float
+        [[xmin, ymin, support], [xmax, ymax, paddle]] in mm: the in-plane extent of the
+        breast and the two plates.
+
+    Raises
+    ------
+    ImagingError
+        An uncompressed phantom, a paddle normal with a component along the nipple axis, or
+        surfaces beyond the recorded plates.
+    """
+    state = phantom.compression
+    if state is None:
+        raise ImagingError(
+            "the phantom is not compressed (its phantom.json has no 'compression' state); "
+            "compress it first: phantomgen compress PHANTOM --model fe --thickness MM --out DIR"
+        )
+    axis = np.asarray(state.axis, dtype=np.float64)
+    if abs(axis[0]) > 1e-9:
+        raise ImagingError(
+            f"the paddle normal {axis.tolist()} has a component along the nipple axis x; "
+            "only CC and MLO paddles (rotated about x) can be imaged"
+        )
+    alpha = float(np.arctan2(axis[1], axis[2]))
+    c, s = np.cos(alpha), np.sin(alpha)
+    rot = np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])  # rot @ axis = +z
+    surfaces = tuple(sf.with_vertices(sf.vertices @ rot.T) for sf in phantom.surfaces)
+    v = surfaces[0].vertices
+    lo, hi = float(v[:, 2].min()), float(v[:, 2].max())
+    tol = 0.01 + 1e-9 * state.thickness_mm
+    if lo < state.support_mm - tol or hi > state.paddle_mm + tol:
+        raise ImagingError(
+            f"the breast reaches {lo:.3f}–{hi:.3f} mm along the paddle normal, beyond the plates "
+            f"recorded in its compressed state ({state.support_mm:.3f}–{state.paddle_mm:.3f} mm); "
+            "the phantom.json 'compression' entry does not belong to these surfaces"
+        )
+    placed_state = replace(state, axis=(0.0, 0.0, 1.0))
+    placed = SurfacePhantom(surfaces, None, phantom.provenance, placed_state)
+    bounds = np.array(
+        [
+            [v[:, 0].min(), v[:, 1].min(), state.support_mm],
+            [v[:, 0].max(), v[:, 1].max(), state.paddle_mm],
+        ]
+    )
+    return placed, bounds
+
+
+def imaging_views(placed_bounds: np.ndarray, system: ImagingSystem, mode: str) -> list[View]:
+    """The views :func:`simulate` images: the DM view or the system's DBT sweep.
+
+    Parameters
+    ----------
+    placed_bounds : (2, 3) float
+        The bounds from :func:`imaging_frame`, mm.
+    system : ImagingSystem
+    mode : {"dm", "dbt"}
+    """
+    if mode not in ("dm", "dbt"):
+        raise ImagingError(f"mode must be 'dm' or 'dbt', got {mode!r}")
+    geometry = system.dm_geometry() if mode == "dm" else system.geometry
+    return breast_views(geometry, placed_bounds)
+
+
 def simulate(
     phantom: SurfacePhantom,
     system: ImagingSystem,
     mode: str = "dm",
     settings: ExposureSettings = ExposureSettings(),
     progress=None,
+    path_lengths_of=None,
 ) -> tuple[list[ViewImage], dict]:
     """DM image or DBT sweep of a compressed phantom.
 
     Parameters
     ----------
     phantom : SurfacePhantom
-        Compressed (CC frame), outermost surface first.
+        Compressed (``phantom.compression`` set: CC or MLO), outermost surface first.  It
+        is placed by :func:`imaging_frame`; an uncompressed phantom raises
+        :class:`ImagingError`.
     system : ImagingSystem
     mode : {"dm", "dbt"}
     settings : ExposureSettings
     progress : callable(stage, done, total), optional
+    path_lengths_of : callable(index, view) -> (s, rows, cols) float32, optional
+        Per-surface path lengths of view ``index`` (surfaces in phantom order, mm) of the
+        placed phantom, when they were computed already (``phantomgen run`` saves them);
+        default: projected here.
 
     Returns
     -------
     views : list of ViewImage
     record : dict
-        Exposure (mAs per view, kVp, spectrum, HVL), entrance air kerma, SPR,
-        seed and timings — JSON-able.
+        Exposure (mAs per view, kVp, spectrum, HVL), entrance air kerma, SPR, the
+        compressed state, seed and timings — JSON-able.
     """
     if mode not in ("dm", "dbt"):
         raise ImagingError(f"mode must be 'dm' or 'dbt', got {mode!r}")
@@ -279,10 +367,22 @@ def simulate(
     t_start = time.perf_counter()
     rng = np.random.default_rng(settings.seed)
     geometry = system.dm_geometry() if mode == "dm" else system.geometry
-    v = phantom.outer.vertices
-    bounds = np.stack([v.min(axis=0), v.max(axis=0)])
-    thickness = float(bounds[1, 2] - bounds[0, 2])
-    views = breast_views(geometry, bounds)
+    phantom, bounds = imaging_frame(phantom)
+    state = phantom.compression
+    thickness = state.thickness_mm
+    views = imaging_views(bounds, system, mode)
+
+    def lengths_of(k: int, view: View) -> np.ndarray:
+        if path_lengths_of is None:
+            return stacked_path_lengths(phantom, view)
+        got = np.asarray(path_lengths_of(k, view))
+        want = (len(phantom.surfaces), *view.shape)
+        if got.shape != want:
+            raise ImagingError(
+                f"precomputed path lengths of view {k} have shape {got.shape}, expected {want}"
+            )
+        return got
+
     spectrum = beam_spectrum(system, mode, settings.bin_kev)
     # The readout gain keeps the default's ADU per unit air kerma at any pitch (binning).
     gain = DetectorModel.gain_adu_per_e * (0.085 / geometry.pixel_mm) ** 2
@@ -295,8 +395,9 @@ def simulate(
     )
 
     # Exposure: the DM (or central DBT) view at 1 mAs decides the AEC.
-    central = views[len(views) // 2]
-    lengths_c = stacked_path_lengths(phantom, central)
+    k_central = len(views) // 2
+    central = views[k_central]
+    lengths_c = lengths_of(k_central, central)
     breast_c = lengths_c[0] > 0
     e = np.asarray(spectrum.energies_kev)
     # Unattenuated signal per mAs at the spectrum's reference distance, one pixel.
@@ -321,7 +422,7 @@ def simulate(
     out = []
     for k, view in enumerate(views):
         t0 = time.perf_counter()
-        lengths = lengths_c if view is central else stacked_path_lengths(phantom, view)
+        lengths = lengths_c if view is central else lengths_of(k, view)
         breast = lengths[0] > 0
         if view is central and mom_c is not None:
             # every moment is linear in the mAs: the AEC's 1 mAs evaluation scales
@@ -373,6 +474,7 @@ def simulate(
         "system": system.name,
         "views": len(views),
         "thickness_mm": thickness,
+        "compression": state.to_dict(),
         "kvp": spectrum.spec.kvp,
         "spectrum": spectrum.spec.label,
         "hvl_mm_al": spectrum.hvl_mm_al,
@@ -426,10 +528,11 @@ def write_images(
     spec = SPECTRUM_PRESETS[system.dm_spectrum if mode == "dm" else system.dbt_spectrum]
     geometry = system.dm_geometry() if mode == "dm" else system.geometry
     thickness = record["thickness_mm"]
+    state = record["compression"]
     written = []
     for k, v in enumerate(views):
         info = AcquisitionInfo(
-            view="CC",
+            view=state["view"],
             laterality=laterality,
             kvp=record["kvp"],
             target=spec.target,
@@ -448,7 +551,9 @@ def write_images(
             organ_dose_mgy=None
             if record.get("mean_glandular_dose_mgy") is None
             else record["mean_glandular_dose_mgy"] / len(views),
-            angle_deg=v.info["angle_deg"],
+            # the C-arm angle: the paddles' rotation (MLO) plus the source's sweep angle
+            angle_deg=state["angle_deg"] + v.info["angle_deg"],
+            compression_force_n=state["force_n"],
             subject_id=subject_id,
             provenance={"seed": record["settings"]["seed"], **(provenance or {})},
         )

@@ -9,8 +9,9 @@ from scipy.optimize import brentq
 
 from phantomgen.compress.fe import FEOptions, compress_fe, write_fe_compression
 from phantomgen.compress.simple import CompressionError, compress_simple
+from phantomgen.core.folder import read_phantom
 from phantomgen.core.meshcheck import validate_phantom
-from phantomgen.core.phantom import Surface, SurfacePhantom, read_phantom
+from phantomgen.core.phantom import Surface, SurfacePhantom
 from phantomgen.subject.synth import SubjectParams, synthesize_phantom
 
 E, NU = 5.0, 0.499
@@ -228,7 +229,7 @@ def test_untangle_removes_a_fold_with_a_local_affine_patch():
 
 def test_cli_compress_fe_and_compare(breast, tmp_path):
     from cli import main
-    from phantomgen.core.phantom import write_phantom
+    from phantomgen.core.folder import write_phantom
 
     ph = breast
     h = float(np.ptp(ph.outer.vertices[:, 2]))

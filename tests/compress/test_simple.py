@@ -56,3 +56,16 @@ def test_input_phantom_not_modified(nested_phantom):
     compress_simple(nested_phantom, 30.0, "mlo")
     for s, b in zip(nested_phantom.surfaces, before, strict=True):
         np.testing.assert_array_equal(s.vertices, b)
+
+
+def test_compressed_state_matches_the_surfaces(nested_phantom):
+    import numpy as np
+
+    for view, angle in (("cc", 0.0), ("mlo", 45.0)):
+        out, rec = compress_simple(nested_phantom, 50.0, view)
+        st = out.compression
+        assert (st.model, st.view, st.angle_deg, st.force_n) == ("simple", view.upper(), angle, None)
+        za = out.outer.vertices @ np.asarray(st.axis)
+        assert za.min() == pytest.approx(st.support_mm, abs=1e-9)
+        assert za.max() == pytest.approx(st.paddle_mm, abs=1e-9)
+        assert st.thickness_mm == 50.0

@@ -26,7 +26,8 @@ def test_every_error_class_subclasses_the_base():
                 and obj.__module__ == mod.__name__
                 and not name.startswith("_")
             ):
-                (found if issubclass(obj, PhantomgenError) else stray).append(f"{mod.__name__}.{name}")
+                where = found if issubclass(obj, PhantomgenError) else stray
+                where.append(f"{mod.__name__}.{name}")
     assert not stray, f"errors outside the PhantomgenError base: {stray}"
     assert len(found) >= 20, found
 

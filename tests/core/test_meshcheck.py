@@ -9,6 +9,7 @@ import pytest
 import trimesh
 
 from phantomgen.core import meshcheck as mc
+from phantomgen.core.folder import read_phantom, write_phantom
 from phantomgen.core.meshcheck import (
     points_inside,
     self_intersecting_pairs,
@@ -17,13 +18,7 @@ from phantomgen.core.meshcheck import (
     validate_phantom,
     validate_surface,
 )
-from phantomgen.core.phantom import (
-    PhantomFormatError,
-    Surface,
-    SurfacePhantom,
-    read_phantom,
-    write_phantom,
-)
+from phantomgen.core.phantom import PhantomFormatError, Surface, SurfacePhantom
 
 # --------------------------------------------------------------------------- fixtures
 

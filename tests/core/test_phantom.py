@@ -5,14 +5,8 @@ import json
 import numpy as np
 import pytest
 
-from phantomgen.core.phantom import (
-    LabelVolume,
-    PhantomFormatError,
-    Surface,
-    SurfacePhantom,
-    read_phantom,
-    write_phantom,
-)
+from phantomgen.core.folder import read_phantom, write_phantom
+from phantomgen.core.phantom import LabelVolume, PhantomFormatError, Surface, SurfacePhantom
 
 
 def with_labels(phantom):
@@ -113,3 +107,34 @@ def test_atomic_writes_get_ordinary_permissions(tmp_path):
         os.umask(mask)
     assert path.read_bytes() == b"x"
     assert (path.stat().st_mode & 0o777) == 0o644  # not the temporary file's 0600
+
+
+def test_compressed_state_round_trips_and_bad_entries_are_named(tmp_path, nested_phantom):
+    import json
+
+    from phantomgen.core.phantom import CompressionState, PhantomFormatError
+
+    th = np.deg2rad(45.0)
+    state = CompressionState(
+        "fe", "mlo", (0.0, np.sin(th), np.cos(th)), -12.5, 50.0, 45.0, 95.5, 12000.0
+    )
+    assert state.view == "MLO" and state.paddle_mm == pytest.approx(37.5)
+    ph = SurfacePhantom(nested_phantom.surfaces, None, {"k": 1}, state)
+    write_phantom(ph, tmp_path / "p")
+    back = read_phantom(tmp_path / "p", validate=False)
+    assert back.compression == state
+    assert read_phantom(tmp_path / "p", validate=False).provenance == {"k": 1}
+    write_phantom(nested_phantom, tmp_path / "u")
+    assert read_phantom(tmp_path / "u", validate=False).compression is None
+
+    doc = json.loads((tmp_path / "p" / "phantom.json").read_text())
+    for bad, msg in [
+        ({**doc["compression"], "view": "ML"}, "view"),
+        ({**doc["compression"], "axis": [0, 0, 2]}, "unit vector"),
+        ({**doc["compression"], "thickness_mm": -5}, "positive"),
+        ({**doc["compression"], "force": 3}, "unknown keys"),
+        ([1, 2], "must be an object"),
+    ]:
+        (tmp_path / "p" / "phantom.json").write_text(json.dumps({**doc, "compression": bad}))
+        with pytest.raises(PhantomFormatError, match=msg):
+            read_phantom(tmp_path / "p", validate=False)

@@ -83,8 +83,8 @@ def test_same_inputs_same_bytes(tmp_path, nested_phantom, config):
 
 def test_projection_matches_direct_call(tmp_path, nested_phantom, config):
     doc = run(tmp_path, lambda: nested_phantom, {"kind": "test"}, config)
+    from phantomgen.core.folder import read_phantom
     from phantomgen.core.geometry import View
-    from phantomgen.core.phantom import read_phantom
 
     compressed = read_phantom(tmp_path / "compressed")
     with np.load(tmp_path / "projections" / "dbt_00.npz") as z:

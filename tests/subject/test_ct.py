@@ -11,7 +11,8 @@ import SimpleITK as sitk
 from scipy.optimize import curve_fit
 from scipy.special import erf
 
-from phantomgen.core.phantom import LabelVolume, SurfacePhantom, write_phantom
+from phantomgen.core.folder import write_phantom
+from phantomgen.core.phantom import LabelVolume, SurfacePhantom
 from phantomgen.subject.ctsim import (
     CTSimParams,
     _resample_box_reference,

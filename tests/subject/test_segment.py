@@ -10,7 +10,8 @@ import pytest
 from scipy import ndimage
 from skimage.filters import threshold_isodata
 
-from phantomgen.core.phantom import glandular_fraction, read_phantom, write_phantom
+from phantomgen.core.folder import read_phantom, write_phantom
+from phantomgen.core.phantom import glandular_fraction
 from phantomgen.subject import segment as sg
 from phantomgen.subject.ctsim import CTSimParams, simulate_ct
 from phantomgen.subject.ctvolume import CTVolume, write_ct

@@ -5,13 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from phantomgen.core.folder import write_phantom
 from phantomgen.core.meshcheck import (
     nesting_problems,
     points_inside,
     surface_problems,
     validate_phantom,
 )
-from phantomgen.core.phantom import LabelVolume, SurfacePhantom, write_phantom
+from phantomgen.core.phantom import LabelVolume, SurfacePhantom
 from phantomgen.subject.surfaces import SEED_LEVELS, surfaces_from_labels
 from phantomgen.subject.synth import SubjectParams, synthesize, synthesize_phantom
 

@@ -12,14 +12,9 @@ import numpy as np
 import pytest
 import trimesh
 
+from phantomgen.core.folder import write_phantom
 from phantomgen.core.meshcheck import validate_phantom
-from phantomgen.core.phantom import (
-    LabelVolume,
-    SurfacePhantom,
-    glandular_fraction,
-    mesh_volume,
-    write_phantom,
-)
+from phantomgen.core.phantom import LabelVolume, SurfacePhantom, glandular_fraction, mesh_volume
 from phantomgen.subject.synth import SubjectParams, synthesize
 from templates.correspond import landmarks, register, similarity_from_landmarks
 from templates.density import DensityError, assign_tissues, level_counts
@@ -377,7 +372,7 @@ def test_cli_morph_and_templates(tmp_path, capsys):
         ]
     )
     assert rc == 0
-    from phantomgen.core.phantom import read_phantom
+    from phantomgen.core.folder import read_phantom
 
     ph = read_phantom(out)  # validated on read
     assert ph.outer.volume_mm3 / 1e3 == pytest.approx(400.0, rel=0.02)

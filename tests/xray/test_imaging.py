@@ -5,10 +5,18 @@ import pytest
 import trimesh
 
 from phantomgen.core.geometry import SystemGeometry
-from phantomgen.core.phantom import Surface, SurfacePhantom
+from phantomgen.core.phantom import CompressionState, Surface, SurfacePhantom
 from phantomgen.xray.detector import DetectorModel, absorption_efficiency
 from phantomgen.xray.dosimetry import spectral_dgn
-from phantomgen.xray.imaging import ExposureSettings, beam_spectrum, simulate, write_images
+from phantomgen.xray.imaging import (
+    ExposureSettings,
+    ImagingError,
+    beam_spectrum,
+    imaging_frame,
+    simulate,
+    stacked_path_lengths,
+    write_images,
+)
 from phantomgen.xray.materials import linear_attenuation_per_mm
 from phantomgen.xray.systems import ImagingSystem
 
@@ -23,10 +31,30 @@ COARSE = ImagingSystem(
 )
 
 
-def slab(thickness=40.0):
+def slab(thickness=40.0, force_n=None):
+    """A CC-compressed adipose slab between plates at z = ±thickness/2."""
     box = trimesh.creation.box(extents=(80.0, 120.0, thickness))
     v = box.vertices + [40.0, 0.0, 0.0]  # chest wall at x = 0
-    return SurfacePhantom((Surface("breast", v, box.faces, "adipose", None),))
+    state = CompressionState("simple", "CC", (0.0, 0.0, 1.0), -thickness / 2, thickness)
+    if force_n is not None:
+        state = CompressionState(
+            "fe", "CC", (0.0, 0.0, 1.0), -thickness / 2, thickness, 0.0, force_n, 9000.0
+        )
+    return SurfacePhantom((Surface("breast", v, box.faces, "adipose", None),), compression=state)
+
+
+def mlo_slab(thickness=40.0, angle_deg=45.0, lift_mm=7.0):
+    """The same slab as an MLO at ``angle_deg``: rotated about x, paddle normal rotated too."""
+    cc = slab(thickness)
+    th = np.deg2rad(angle_deg)
+    rot = np.array([[1, 0, 0], [0, np.cos(th), np.sin(th)], [0, -np.sin(th), np.cos(th)]])
+    axis = rot @ [0.0, 0.0, 1.0]
+    v = cc.outer.vertices @ rot.T + lift_mm * axis  # also shifted along the normal
+    state = CompressionState(
+        "fe", "MLO", tuple(axis), lift_mm - thickness / 2, thickness, angle_deg, 80.0, 9000.0
+    )
+    surface = Surface("breast", v, cc.outer.faces, "adipose", None)
+    return SurfacePhantom((surface,), compression=state)
 
 
 def test_uniform_slab_matches_analytic_polyenergetic_signal():
@@ -139,3 +167,77 @@ def test_aec_image_does_not_saturate_at_any_pitch():
         assert record["saturated_breast_fraction"] == 0.0
         breast = views[0].path_breast_mm > 0
         assert 100 < np.median(views[0].raw_adu[breast]) < 16383
+
+
+def test_uncompressed_phantom_is_refused_by_name():
+    cc = slab(40.0)
+    bare = SurfacePhantom(cc.surfaces)
+    with pytest.raises(ImagingError, match="not compressed"):
+        simulate(bare, COARSE, "dm")
+
+
+def test_state_that_does_not_fit_the_surfaces_is_refused():
+    cc = slab(40.0)
+    wrong = SurfacePhantom(
+        cc.surfaces, compression=CompressionState("simple", "CC", (0, 0, 1), -10.0, 20.0)
+    )
+    with pytest.raises(ImagingError, match="beyond the plates"):
+        simulate(wrong, COARSE, "dm")
+
+
+def test_mlo_is_imaged_along_its_paddle_normal(tmp_path):
+    """An MLO slab gives the CC slab's image exactly: the detector follows the paddles."""
+    settings = ExposureSettings(mas=40.0, scatter=False, noise=False)
+    (cc,), rec_cc = simulate(slab(40.0), COARSE, "dm", settings)
+    (mlo,), rec_mlo = simulate(mlo_slab(40.0), COARSE, "dm", settings)
+    placed, bounds = imaging_frame(mlo_slab(40.0))
+    np.testing.assert_allclose(bounds[:, 2], [7.0 - 20.0, 7.0 + 20.0], atol=1e-9)
+    np.testing.assert_allclose(placed.compression.axis, (0.0, 0.0, 1.0))
+    assert cc.raw_adu.shape == mlo.raw_adu.shape
+    # the same path lengths through a 40 mm slab (to float32 rounding) and the same signal
+    np.testing.assert_allclose(mlo.path_breast_mm, cc.path_breast_mm, atol=2e-4)
+    np.testing.assert_allclose(mlo.mean_e, cc.mean_e, rtol=1e-4)
+    assert rec_mlo["thickness_mm"] == rec_cc["thickness_mm"] == 40.0
+    assert rec_mlo["compression"]["view"] == "MLO"
+    write_images([mlo], rec_mlo, COARSE, tmp_path, subject_id="mlo")
+    ds = pydicom.dcmread(tmp_path / "dm_for_processing.dcm")
+    assert ds.ViewPosition == "MLO"
+    assert ds.ViewCodeSequence[0].CodeValue == "399368009"
+    assert float(ds.BodyPartThickness) == pytest.approx(40.0)
+    assert float(ds.CompressionForce) == pytest.approx(80.0)
+    assert float(ds.PositionerPrimaryAngle) == pytest.approx(45.0)
+
+
+def test_thickness_comes_from_the_state_not_the_extent(tmp_path):
+    """A breast that does not touch the paddle: the plates' separation is the thickness."""
+    cc = slab(40.0, force_n=60.0)
+    roomy = SurfacePhantom(
+        cc.surfaces,
+        compression=CompressionState("fe", "CC", (0, 0, 1), -20.0, 45.0, 0.0, 60.0, 9000.0),
+    )
+    views, record = simulate(roomy, COARSE, "dm", ExposureSettings(mas=10.0, noise=False))
+    assert record["thickness_mm"] == 45.0
+    write_images(views, record, COARSE, tmp_path, subject_id="roomy")
+    ds = pydicom.dcmread(tmp_path / "dm_for_presentation.dcm")
+    assert ds.ViewPosition == "CC"
+    assert float(ds.BodyPartThickness) == pytest.approx(45.0)
+    assert float(ds.CompressionForce) == pytest.approx(60.0)
+
+
+def test_precomputed_path_lengths_give_the_same_images():
+    phantom = slab(40.0)
+    settings = ExposureSettings(mas=30.0, seed=3)
+    views, _ = simulate(phantom, COARSE, "dbt", settings)
+    placed, _ = imaging_frame(phantom)
+    calls = []
+
+    def given(k, view):
+        calls.append(k)
+        return stacked_path_lengths(placed, view)
+
+    again, _ = simulate(phantom, COARSE, "dbt", settings, path_lengths_of=given)
+    assert sorted(calls) == [0, 1, 2]
+    for a, b in zip(views, again, strict=True):
+        np.testing.assert_array_equal(a.raw_adu, b.raw_adu)
+    with pytest.raises(ImagingError, match="shape"):
+        simulate(phantom, COARSE, "dm", settings, path_lengths_of=lambda k, v: np.zeros((1, 2, 2)))

@@ -2,8 +2,8 @@
 
 Usage::
 
-    python benchmarks/fem.py [--sizes 10000 50000 100000 200000] [--quick]
-                             [--geometries cube,breast] [--out FILE.json]
+    python benchmarks/fem_vs_felupe.py [--sizes 10000 50000 100000 200000] [--quick]
+                                       [--geometries cube,breast] [--out FILE.json]
 
 Both codes solve the same boundary-value problems on the same tet meshes (built once
 here with :mod:`fem.mesh`, saved, and handed as the same ``nodes`` / ``tets`` arrays to
@@ -80,6 +80,10 @@ A run past ``--timeout`` (default 3600 s) or above ``--mem-limit-gib`` resident 
 (default 70 % of the machine's MemAvailable at the start) is killed and recorded with
 its reason; the benchmark goes on, skipping the larger sizes of that code and geometry.
 With ``--out`` the JSON is rewritten after every case (``"partial": true`` until the end).
+``"excluded"`` lists what the comparison lacks, with the reason: sizes and geometries not
+run (``--quick``), and per case each code that was skipped, killed, failed or did not
+converge.  The record starts with the command line, a UTC timestamp and the environment
+(``benchmarks/_env.py``).
 
 Threads: ``--cores`` (default 2) cores via ``os.sched_setaffinity``; ``OMP``, ``MKL``,
 ``OPENBLAS`` thread counts set to the same number before numpy is imported (PARDISO
@@ -126,7 +130,6 @@ import argparse
 import gc
 import hashlib
 import json
-import platform
 import resource
 import subprocess
 import tempfile
@@ -134,13 +137,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-
-ROOT = Path(__file__).resolve().parents[1]
-# this file is named fem.py: drop its own folder from the path so ``import fem`` finds
-# the package, not this script
-_HERE = Path(__file__).resolve().parent
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
-sys.path.insert(0, str(ROOT))
+from _env import record_header
 
 MIB = 1 << 20
 MN_PER_N = 1000.0  # kPa·mm² = mN
@@ -608,54 +605,38 @@ def felupe_status() -> tuple[bool, str | None, str | None]:
     return True, felupe.__version__, None
 
 
-def environment() -> dict:
-    from importlib.metadata import PackageNotFoundError, version
+def fem_sources_sha1() -> str | None:
+    """SHA-1 (12 hex digits) of the imported ``fem`` package's *.py (the tree may be dirty)."""
+    from importlib.util import find_spec
 
-    def ver(p):
-        try:
-            return version(p)
-        except PackageNotFoundError:
-            return None
-
-    cpu = platform.processor()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    try:
-        git = subprocess.run(
-            ["git", "describe", "--always", "--dirty"],
-            cwd=ROOT,
-            capture_output=True,
-            text=True,
-        ).stdout.strip()
-    except OSError:
-        git = None
-    try:
-        load = os.getloadavg()
-    except OSError:
-        load = None
+    spec = find_spec("fem")
+    if spec is None or spec.origin is None:
+        return None
     h = hashlib.sha1()
-    for f in sorted((ROOT / "fem").glob("*.py")):
+    for f in sorted(Path(spec.origin).parent.glob("*.py")):
         h.update(f.name.encode() + f.read_bytes())
-    return {
-        "phantomgen_git": git or None,
-        "fem_sources_sha1": h.hexdigest()[:12],  # fem/*.py as run (the tree may be dirty)
-        "python": platform.python_version(),
-        "numpy": np.__version__,
-        "scipy": ver("scipy"),
-        "felupe": ver("felupe"),
-        "pypardiso": ver("pypardiso"),
-        "mkl": ver("mkl"),
-        "cpu": cpu,
-        "os_cpu_count": os.cpu_count(),
-        "cores_used": _AFFINITY,
-        "thread_env": {k: os.environ.get(k) for k in _THREAD_VARS},
-        "load_average_at_start": list(load) if load else None,
-    }
+    return h.hexdigest()[:12]
+
+
+def excluded_cases(result: dict, requested: dict) -> list[dict]:
+    """Cases left out of the comparison: not run (``--quick``), skipped or failed per code."""
+    out = [
+        {"case": f"{g}_~{n}", "reason": "--quick: the ~10 k-tet cube only"}
+        for g in requested["geometries"]
+        for n in requested["sizes"]
+        if (g, n) not in requested["run"]
+    ]
+    for c in result["cases"]:
+        for code in ("fem", "felupe"):
+            r = c.get(code)
+            why = c.get(f"{code}_skipped")
+            if r is None or why:
+                out.append({"case": c["name"], "code": code, "reason": why or "not run"})
+            elif "error" in r:
+                out.append({"case": c["name"], "code": code, "reason": f"failed: {r['error']}"})
+            elif not r.get("converged"):
+                out.append({"case": c["name"], "code": code, "reason": "failed: not converged"})
+    return out
 
 
 def main(argv=None) -> int:
@@ -686,10 +667,22 @@ def main(argv=None) -> int:
         return 0
 
     quick = args.quick
+    asked = [g.strip() for g in args.geometries.split(",") if g.strip()]
     sizes = [10_000] if quick else args.sizes
-    geoms = ["cube"] if quick else [g.strip() for g in args.geometries.split(",") if g.strip()]
+    geoms = ["cube"] if quick else asked
     if not set(geoms) <= set(GEOMETRIES):
         ap.error(f"--geometries: unknown {sorted(set(geoms) - set(GEOMETRIES))}")
+    header = record_header(argv, script=__file__, packages=("felupe", "pypardiso", "mkl"))
+    header["environment"].update(
+        fem_sources_sha1=fem_sources_sha1(),  # fem/*.py as run (the tree may be dirty)
+        cores_used=_AFFINITY,
+        threads_per_run=_CORES,
+    )
+    requested = {
+        "geometries": asked,
+        "sizes": args.sizes,
+        "run": {(g, n) for g in geoms for n in sizes},
+    }
     have_fe, fe_version, fe_reason = (
         (False, None, "--no-felupe") if args.no_felupe else felupe_status()
     )
@@ -702,8 +695,8 @@ def main(argv=None) -> int:
     cf = closed_form_cube()
     result: dict = {
         "benchmark": "fem",
+        **header,
         "quick": quick,
-        "environment": environment(),
         "problem": {
             "units": "mm, kPa; forces in N (1 N = 1000 kPa mm^2)",
             "material": {
@@ -763,6 +756,7 @@ def main(argv=None) -> int:
         result["felupe_skipped"] = fe_reason
     cases: list[dict] = []
     result["cases"] = cases
+    result["excluded"] = []  # filled in after every case (excluded_cases)
     killed: dict[tuple[str, str], str] = {}  # (geometry, code) -> why larger sizes are skipped
 
     def run_code(code, tmp, name, geom, n_tets, spec, reps):
@@ -841,11 +835,13 @@ def main(argv=None) -> int:
                             )
                 cases.append(case)
                 summarize(result, geoms, quick, t_start, partial=True)
+                result["excluded"] = excluded_cases(result, requested)
                 if args.out:  # partial results survive an interrupted run
                     args.out.parent.mkdir(parents=True, exist_ok=True)
                     args.out.write_text(json.dumps(result, indent=2) + "\n")
 
     summarize(result, geoms, quick, t_start, partial=False)
+    result["excluded"] = excluded_cases(result, requested)
     text = json.dumps(result, indent=2)
     print(text)
     if args.out:
