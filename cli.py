@@ -191,43 +191,103 @@ def _shape_coords(text: str | None):
         ) from exc
 
 
-def _default_subject(kind: str):
-    """(subject callable, subject record) of ``phantomgen run``'s embedded default."""
-    if kind == "synthetic":
+def _run_subject(args):
+    """(subject callable, subject record) of ``phantomgen run``.
+
+    The embedded default is the template library's mean shape at 600 mL / 20 %; ``--volume``
+    and ``--density`` change the size and density, ``--seed`` draws the shape (templates) or
+    the texture (synthetic) from that seed.
+    """
+    if args.subject == "synthetic":
         from phantomgen.subject.synth import (
             DEFAULT_SEED,
+            SubjectParams,
             default_subject_params,
             synthesize_phantom,
         )
 
-        params, seed, voxel = default_subject_params(), DEFAULT_SEED, 0.5
+        seed = DEFAULT_SEED if args.seed is None else args.seed
+        fixed = {"volume_ml": args.volume, "glandular_fraction": args.density}
+        fixed = {k: v for k, v in fixed.items() if v is not None}
+        if args.seed is None:
+            from dataclasses import replace
+
+            params = replace(default_subject_params(), **fixed)
+        else:
+            params = SubjectParams.draw(seed, **fixed)
+        voxel = 0.5
         record = {"kind": "synthetic", "params": params.to_dict(), "seed": seed, "voxel_mm": voxel}
         return (lambda: synthesize_phantom(params, voxel_mm=voxel, seed=seed)), record
+    from dataclasses import replace
+
     from phantomgen.core.version import __version__
     from templates import DEFAULT_LIBRARY, DEFAULT_REQUEST, morph
 
+    request = DEFAULT_REQUEST
+    if args.volume is not None:
+        request = replace(request, volume_ml=args.volume)
+    if args.density is not None:
+        request = replace(request, glandular_fraction=args.density)
+    if args.seed is not None:  # a shape drawn from the seed instead of the mean shape
+        request = replace(request, seed=args.seed, shape=None)
     record = {
         "kind": "template-morph",
-        "request": DEFAULT_REQUEST.to_dict(),
+        "request": request.to_dict(),
         "library": str(DEFAULT_LIBRARY.name),
         "software": __version__,  # the shipped library changes with the version
     }
-    return (lambda: morph(DEFAULT_REQUEST, progress=_progress_bar())), record
+    return (lambda: morph(request, progress=_progress_bar())), record
+
+
+def _fe_stage_reporter():
+    """Prints the FE stages and load steps on one line each (the FE run takes about a minute)."""
+
+    def report(stage: str, info: dict) -> None:
+        if stage == "solve":
+            load = info.get("load")
+            if load is not None:
+                print(f"  FE load step: {100 * float(load):5.1f} %", file=sys.stderr, flush=True)
+        else:
+            print(f"FE compression: {stage}", file=sys.stderr, flush=True)
+
+    return report
 
 
 def cmd_run(args) -> int:
     from phantomgen.pipeline.run import RunConfig, run
+    from phantomgen.xray.systems import load_system
 
-    subject, record = _default_subject(args.subject)
+    thickness = args.thickness
+    if thickness is None and args.force is None:
+        thickness = 50.0
+    config = RunConfig(
+        compression=args.compression,
+        thickness_mm=thickness,
+        force_n=args.force,
+        view=args.view,
+        imaging=load_system(args.system),
+        dbt=not args.no_dbt,
+        image_seed=0 if args.seed is None else args.seed,
+    )
+    subject, record = _run_subject(args)
     doc = run(
         args.out,
         subject=subject,
         subject_record=record,
-        config=RunConfig(),
+        config=config,
         progress=_progress_bar(),
+        fe_progress=_fe_stage_reporter(),
     )
     total = sum(doc["timings"].values())
-    print(f"wrote {Path(args.out) / 'run.json'} ({len(doc['projections'])} views, {total:.0f} s)")
+    dm = doc["images"]["dm"]
+    mgd = dm.get("mean_glandular_dose_mgy")
+    print(
+        f"wrote {Path(args.out) / 'run.json'} ({len(doc['projections'])} views, {total:.0f} s; "
+        f"{config.compression} {config.view.upper()} at {dm['thickness_mm']:.1f} mm, "
+        f"DM {dm['total_mas']:.1f} mAs, MGD "
+        + ("n/a" if mgd is None else f"{mgd:.2f} mGy")
+        + ")"
+    )
     return 0
 
 
@@ -445,7 +505,9 @@ def build_parser() -> argparse.ArgumentParser:
     j.add_argument("--path-length", required=True, help="output .npy, (rows, cols) float32 mm")
     j.set_defaults(func=cmd_project)
 
-    r = sub.add_parser("run", help="the default subject, compressed and projected (CC + DBT)")
+    r = sub.add_parser(
+        "run", help="a subject, FE-compressed, projected once and imaged (DM + DBT)"
+    )
     r.add_argument("--out", default="phantomgen-run", help="output folder")
     r.add_argument(
         "--subject",
@@ -454,6 +516,33 @@ def build_parser() -> argparse.ArgumentParser:
         help="a morphed template phantom (default: 600 mL, 20 %%, mean shape) or the "
         "synthetic default subject",
     )
+    r.add_argument("--volume", type=float, default=None, help="breast volume, mL (default 600)")
+    r.add_argument(
+        "--density", type=float, default=None, help="glandular fraction 0-0.7 (default 0.20)"
+    )
+    r.add_argument(
+        "--seed",
+        type=int,
+        default=None,
+        help="draws the shape (template) or texture (synthetic) and seeds the image noise "
+        "(default: the mean shape, noise seed 0)",
+    )
+    r.add_argument(
+        "--system",
+        default="siemens-mammomat-inspiration",
+        help="imaging system preset or TOML file (phantomgen image --help lists the presets)",
+    )
+    r.add_argument(
+        "--compression",
+        choices=["fe", "simple"],
+        default="fe",
+        help="the FE model (default) or the seed's simple volume-preserving model (baseline)",
+    )
+    rg = r.add_mutually_exclusive_group()
+    rg.add_argument("--thickness", type=float, default=None, help="compressed thickness, mm (50)")
+    rg.add_argument("--force", type=float, default=None, help="paddle force, N (FE only)")
+    r.add_argument("--view", choices=["cc", "mlo"], default="cc")
+    r.add_argument("--no-dbt", action="store_true", help="the DM image only, no DBT sweep")
     r.set_defaults(func=cmd_run)
 
     o = sub.add_parser("morph", help="morph library templates into a breast of any size/density")

@@ -86,7 +86,7 @@ def _git(*args: str) -> str | None:
         )
     except (OSError, subprocess.SubprocessError):
         return None
-    return p.stdout.strip() if p.returncode == 0 else None
+    return p.stdout.rstrip("\n") if p.returncode == 0 else None
 
 
 def git_state() -> dict:
@@ -95,7 +95,7 @@ def git_state() -> dict:
     if commit is None:
         return {"commit": None, "describe": None, "dirty": None, "changed_files": None}
     status = _git("status", "--porcelain", "--untracked-files=no")
-    changed = [ln[3:] for ln in status.splitlines()] if status else []
+    changed = [ln[3:] for ln in status.splitlines() if ln.strip()] if status else []
     return {
         "commit": commit,
         "describe": _git("describe", "--always", "--tags"),

@@ -531,7 +531,8 @@ def main(argv=None) -> int:
             }
         except Exception as exc:  # synth / surfaces missing or failing: report, go on
             result["phantom"] = {"skipped": f"phantom not available: {type(exc).__name__}: {exc}"}
-            excluded.append({"case": "phantom", "reason": result["phantom"]["skipped"]})
+            why = result["phantom"]["skipped"] if "phantom" in selected else str(exc)
+            excluded.append({"case": "phantom", "reason": why})
             print(f"phantom skipped: {exc!r}", file=sys.stderr)
         if ph is not None:
             ph_file = tmp / "phantom.npz"

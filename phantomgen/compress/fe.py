@@ -68,6 +68,10 @@ CLINICAL = {
 }
 
 
+class FECheckError(CompressionError):
+    """An FE compression whose carried surfaces fail a check of :func:`carrying_checks`."""
+
+
 @dataclass(frozen=True)
 class FEOptions:
     """Set-up of one FE compression.
@@ -109,6 +113,13 @@ class FEOptions:
     carry_grid_mm : float
         Knot spacing of the smoothed displacement that carries the fine surfaces, mm
         (:func:`carry_surfaces`).
+    max_push_mm, max_squeezed_fraction, max_smoothing_mm, max_chest_wall_drift_mm : float
+        Limits of :func:`carrying_checks`; a compression past any of them raises
+        :class:`FECheckError`.  Defaults: a push of at most 3 mm (about twice the 1.45 mm
+        breast-CT skin of Huang et al. 2008: deeper, the squeeze moves tissue under the skin
+        band, not just the skin); at most 30 % of the carried vertices squeezed; the smoothed
+        carrying field within 1 mm of the FE field at every vertex; chest-wall vertices within
+        2.5 mm of the wall plane (the sliding wall holds u_x = 0 in the FE solution exactly).
     """
 
     thickness_mm: float | None = None
@@ -128,8 +139,21 @@ class FEOptions:
     linear: str = "auto"
     force_tol: float = 0.01
     carry_grid_mm: float = CARRY_GRID_MM
+    max_push_mm: float = 3.0
+    max_squeezed_fraction: float = 0.30
+    max_smoothing_mm: float = 1.0
+    max_chest_wall_drift_mm: float = 2.5
 
     def __post_init__(self):
+        for name in (
+            "max_push_mm",
+            "max_squeezed_fraction",
+            "max_smoothing_mm",
+            "max_chest_wall_drift_mm",
+        ):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v > 0):
+                raise CompressionError(f"{name} must be a positive number, got {v!r}")
         if (self.thickness_mm is None) == (self.force_n is None):
             raise CompressionError("give exactly one of a target thickness (mm) or force (N)")
         for name in ("thickness_mm", "force_n"):
@@ -702,6 +726,94 @@ def untangle(
     }
 
 
+def carrying_checks(
+    references: list[np.ndarray],
+    carried: list[np.ndarray],
+    final: list[np.ndarray],
+    axis: np.ndarray,
+    target_mm: float,
+    squeeze: dict,
+    carry_info: dict,
+    options: FEOptions,
+) -> dict:
+    """Figures that say how far the carried surfaces are from the FE solution, with limits.
+
+    The FE mesh meets the plates exactly, but the fine surfaces are carried by a smoothed
+    field and the coarse mesh does not follow them to the rim, so they poke beyond a plate
+    and are squeezed back (:func:`squeeze_to_plates`).  A thickness measured after the
+    squeeze is the target by construction; these figures are measured before it or
+    against the FE field, and can fail.
+
+    Parameters
+    ----------
+    references : list of (n_i, 3) float
+        Reference (uncompressed, refined) vertices per surface, mm.
+    carried : list of (n_i, 3) float
+        The same vertices carried by the smoothed field, before the squeeze, mm.
+    final : list of (n_i, 3) float
+        The vertices written out (squeezed and patched), mm.
+    axis : (3,) float
+        Unit paddle normal.
+    target_mm : float
+        Plate separation, mm.
+    squeeze, carry_info : dict
+        The records of :func:`squeeze_to_plates` and :func:`smooth_displacement`.
+    options : FEOptions
+        The limits.
+
+    Returns
+    -------
+    dict
+        ``thickness_before_squeeze_mm``, ``thickness_excess_before_squeeze_mm``,
+        ``squeezed_vertices``, ``squeezed_fraction``, ``max_push_mm``,
+        ``smoothing_max_mm``, ``smoothing_rms_mm``, ``chest_wall_drift_mm`` (largest |x| of the
+        vertices that start on the wall plane x = 0), the ``limits`` and the list of
+        ``failed`` checks.
+    """
+    za = carried[0] @ axis
+    before = float(za.max() - za.min())
+    n_total = int(sum(len(r) for r in references))
+    ref = np.concatenate(references)
+    fin = np.concatenate(final)
+    on_wall = np.abs(ref[:, 0]) <= 0.05
+    drift = float(np.abs(fin[on_wall, 0]).max()) if on_wall.any() else 0.0
+    checks = {
+        "thickness_before_squeeze_mm": before,
+        "thickness_excess_before_squeeze_mm": before - float(target_mm),
+        "squeezed_vertices": int(squeeze["points_moved"]),
+        "squeezed_fraction": squeeze["points_moved"] / max(n_total, 1),
+        "max_push_mm": float(max(squeeze["max_penetration_mm"], default=0.0)),
+        "smoothing_max_mm": float(carry_info.get("smoothing_max_mm", 0.0)),
+        "smoothing_rms_mm": float(carry_info.get("smoothing_rms_mm", 0.0)),
+        "chest_wall_vertices": int(on_wall.sum()),
+        "chest_wall_drift_mm": drift,
+    }
+    limits = {
+        "max_push_mm": options.max_push_mm,
+        "squeezed_fraction": options.max_squeezed_fraction,
+        "smoothing_max_mm": options.max_smoothing_mm,
+        "chest_wall_drift_mm": options.max_chest_wall_drift_mm,
+        # both plates pushing their most: the excess is the sum of the two pushes
+        "thickness_excess_before_squeeze_mm": 2.0 * options.max_push_mm,
+    }
+    checks["limits"] = limits
+    checks["failed"] = [k for k, lim in limits.items() if checks[k] > lim]
+    return checks
+
+
+def _raise_failed_checks(checks: dict) -> None:
+    if not checks["failed"]:
+        return
+    what = "; ".join(
+        f"{k} = {checks[k]:.4g} (limit {checks['limits'][k]:.4g})" for k in checks["failed"]
+    )
+    raise FECheckError(
+        f"the carried surfaces are too far from the FE solution: {what}. A finer tet mesh "
+        "(--target-tets, a smaller surface edge) follows the fine surfaces more closely; "
+        "the limits are FEOptions.max_* (docs/compression.md, 'Checks that can fail')"
+    )
+
+
 def compress_fe(
     phantom: SurfacePhantom,
     options: FEOptions,
@@ -849,6 +961,16 @@ def compress_fe(
         for s, v, f in zip(phantom.surfaces, untangled, faces, strict=True)
     )
     times["untangle_s"] = time.perf_counter() - t0
+    checks = carrying_checks(
+        references,
+        [r[2] for r in refined],
+        list(untangled),
+        axis,
+        target_t,
+        squeeze,
+        carry_info,
+        options,
+    )
 
     record = _record(
         phantom,
@@ -873,6 +995,7 @@ def compress_fe(
         solves,
     )
     times["total_s"] = time.perf_counter() - t_all
+    record["checks"] = checks
     record["timing_s"] = times
     record["wall_time_s"] = times["total_s"]
     provenance = dict(phantom.provenance)
@@ -882,6 +1005,7 @@ def compress_fe(
         "target_thickness_mm": options.thickness_mm,
         "target_force_N": options.force_n,
     }
+    _raise_failed_checks(checks)
     state = CompressionState(
         model="fe",
         view=options.view,

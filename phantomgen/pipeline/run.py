@@ -1,9 +1,10 @@
-"""Whole-pipeline orchestration: subject -> compression -> projections.
+"""Whole-pipeline orchestration: subject -> compression -> path lengths -> images.
 
 The subject source is an argument (a callable returning a
 :class:`~phantomgen.core.phantom.SurfacePhantom`), so the CLI can hand in a
-synthetic subject today and a morphed template later without this module
-importing either.
+synthetic subject or a morphed template without this module importing either.
+Each view is projected once: the per-surface path lengths are saved under
+``projections/`` and the imaging chain images from them.
 """
 
 from __future__ import annotations
@@ -18,15 +19,28 @@ from pathlib import Path
 
 import numpy as np
 
+from phantomgen.compress.fe import FEOptions, compress_fe, write_fe_compression
 from phantomgen.compress.simple import compress_simple
 from phantomgen.core.atomic import atomic_write_bytes, atomic_write_json, json_dumps, npz_bytes
+from phantomgen.core.errors import PhantomgenError
 from phantomgen.core.folder import read_phantom, write_phantom
-from phantomgen.core.geometry import SIEMENS_LIKE, SystemGeometry, View, breast_views
+from phantomgen.core.geometry import View
 from phantomgen.core.phantom import SurfacePhantom
 from phantomgen.core.version import __version__
+from phantomgen.xray.imaging import (
+    ExposureSettings,
+    imaging_frame,
+    imaging_views,
+    simulate,
+    write_images,
+)
 from phantomgen.xray.project import path_lengths
 from phantomgen.xray.systems import PRESETS as SYSTEM_PRESETS
 from phantomgen.xray.systems import ImagingSystem
+
+
+class RunConfigError(PhantomgenError):
+    """``phantomgen run`` settings that do not go together."""
 
 
 @dataclass(frozen=True)
@@ -35,30 +49,73 @@ class RunConfig:
 
     Attributes
     ----------
-    thickness_mm : float
-        Compressed thickness (the seed compressed to 5 cm).
-    system : SystemGeometry
-        DBT / DM geometry (default: Siemens Mammomat Inspiration-like).
-    cc_pixel_mm : float
-        Detector pitch of the CC view (the system's native pitch by default).
+    compression : {"fe", "simple"}
+        The FE model (the default: tissue-specific neo-Hookean between rigid paddles) or
+        the seed's simple volume-preserving model (the baseline).
+    thickness_mm : float or None
+        Compressed thickness, mm (the seed compressed to 5 cm).  Exactly one of
+        ``thickness_mm`` and ``force_n`` is set.
+    force_n : float or None
+        Paddle force, N (FE only: the simple model has no force).
+    view : {"cc", "mlo"}
+    imaging : ImagingSystem
+        The one geometry: the DM image at its native pitch, the DBT sweep binned by
+        ``dbt_binning``; the path lengths are projected on the same views.
+    dbt : bool
+        Also make the DBT sweep.
     dbt_binning : int
-        Pixel binning of the sweep's projections (keeps 25 views × 5 surfaces
-        on disk to a few hundred MB; 1 = native pitch); the DBT images use it too.
-    imaging : ImagingSystem or None
-        System for the DM image and DBT sweep written as DICOM + PNG under
-        ``images/``; ``None`` skips the images.
+        Pixel binning of the sweep (keeps 25 views × 5 surfaces of path lengths on disk to
+        a few hundred MB; 1 = native pitch).
     image_seed : int
         Noise seed of the images.
+    fe : FEOptions or None
+        FE settings other than thickness, force and view (default: ``FEOptions()``'s).
     """
 
-    thickness_mm: float = 50.0
-    system: SystemGeometry = SIEMENS_LIKE
-    cc_pixel_mm: float | None = None
-    dbt_binning: int = 2
-    imaging: ImagingSystem | None = field(
+    compression: str = "fe"
+    thickness_mm: float | None = 50.0
+    force_n: float | None = None
+    view: str = "cc"
+    imaging: ImagingSystem = field(
         default_factory=lambda: SYSTEM_PRESETS["siemens-mammomat-inspiration"]
     )
+    dbt: bool = True
+    dbt_binning: int = 2
     image_seed: int = 0
+    fe: FEOptions | None = None
+
+    def __post_init__(self):
+        if self.compression not in ("fe", "simple"):
+            raise RunConfigError(f"compression must be 'fe' or 'simple', got {self.compression!r}")
+        if (self.thickness_mm is None) == (self.force_n is None):
+            raise RunConfigError("give exactly one of a thickness (mm) and a force (N)")
+        if self.force_n is not None and self.compression == "simple":
+            raise RunConfigError(
+                "the simple model has no force: give --thickness MM, or --compression fe"
+            )
+        if self.view.lower() not in ("cc", "mlo"):
+            raise RunConfigError(f"view must be 'cc' or 'mlo', got {self.view!r}")
+        if int(self.dbt_binning) < 1:
+            raise RunConfigError(f"dbt_binning must be >= 1, got {self.dbt_binning!r}")
+
+    def fe_options(self) -> FEOptions:
+        base = self.fe or FEOptions(thickness_mm=1.0)
+        return replace(
+            base, thickness_mm=self.thickness_mm, force_n=self.force_n, view=self.view.lower()
+        )
+
+    def to_dict(self) -> dict:
+        return {
+            "compression": self.compression,
+            "thickness_mm": self.thickness_mm,
+            "force_n": self.force_n,
+            "view": self.view.lower(),
+            "imaging": self.imaging.to_dict(),
+            "dbt": self.dbt,
+            "dbt_binning": self.dbt_binning,
+            "image_seed": self.image_seed,
+            "fe": asdict(self.fe_options()) if self.compression == "fe" else None,
+        }
 
 
 def _digest(doc) -> str:
@@ -96,15 +153,17 @@ def run(
     subject_record: dict,
     config: RunConfig = RunConfig(),
     progress: Callable[[str, int, int], None] | None = None,
+    fe_progress: Callable[[str, dict], None] | None = None,
 ) -> dict:
-    """Synthesize (or morph) a subject, compress it, and project CC + a DBT sweep.
+    """Make (or morph) a subject, compress it, project each view once and image it.
 
     Parameters
     ----------
     out_dir : path
         Output folder: ``subject/`` (phantom), ``compressed/`` (phantom +
-        ``compression.json``), ``projections/cc.npz``, ``projections/dbt_XX.npz``
-        and ``run.json``.
+        ``compression.json``; FE adds ``fe_mesh.vtu``), ``projections/dm.npz`` and
+        ``projections/dbt_XX.npz`` (per-surface path lengths of the imaged views),
+        ``images/`` (DICOM, TIFF, PNG, ``dm.json``, ``dbt.json``) and ``run.json``.
     subject : callable
         Returns the uncompressed subject phantom.
     subject_record : dict
@@ -112,6 +171,8 @@ def run(
         decides whether an existing ``subject/`` can be reused.
     config : RunConfig
     progress : callable(stage, done, total), optional
+    fe_progress : callable(stage, info), optional
+        Passed to :func:`~phantomgen.compress.fe.compress_fe`.
 
     Returns
     -------
@@ -120,98 +181,111 @@ def run(
 
     Notes
     -----
-    Resumable: a stage whose output exists and was made from the same
-    parameters (a digest recorded in it) is not redone.
+    Resumable: a stage whose output exists and was made from the same parameters (a
+    digest recorded beside it, written last) is not redone.
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     report = progress or (lambda stage, done, total: None)
     timings: dict[str, float] = {}
-    params = {
-        "subject": subject_record,
-        "thickness_mm": config.thickness_mm,
-        "system": asdict(config.system),
-        "cc_pixel_mm": config.cc_pixel_mm,
-        "dbt_binning": config.dbt_binning,
-        "imaging": None if config.imaging is None else config.imaging.name,
-        "image_seed": config.image_seed,
-    }
+    params = {"subject": subject_record, **config.to_dict()}
 
     # 1. Subject.
     t0 = time.perf_counter()
-    subject_dir = out / "subject"
     subject_digest = _digest(subject_record)
-    stamp = subject_dir / ".digest"
-    if (
-        stamp.is_file()
-        and stamp.read_text() == subject_digest
-        and (subject_dir / "phantom.json").is_file()
-    ):
-        phantom = read_phantom(subject_dir)
-        report("subject (reused)", 1, 1)
-    else:
+    phantom = _reuse(out / "subject", subject_digest)
+    if phantom is None:
         report("subject", 0, 1)
         phantom = subject()
-        write_phantom(phantom, subject_dir)
-        atomic_write_bytes(stamp, subject_digest.encode())
-        report("subject", 1, 1)
+        write_phantom(phantom, out / "subject")
+        atomic_write_bytes(out / "subject" / ".digest", subject_digest.encode())
+    report("subject", 1, 1)
     timings["subject_s"] = time.perf_counter() - t0
 
-    # 2. Compression (simple model; cheap, always redone so it matches the subject).
+    # 2. Compression (FE by default; the seed's simple model as baseline).
     t0 = time.perf_counter()
-    compressed, comp_record = compress_simple(phantom, config.thickness_mm, "cc")
-    write_phantom(compressed, out / "compressed")
-    atomic_write_json(out / "compressed" / "compression.json", comp_record)
+    comp_params = {k: v for k, v in params.items() if k not in ("imaging", "dbt", "image_seed")}
+    comp_digest = _digest({"subject": subject_digest, **comp_params, "v": __version__})
+    comp_dir = out / "compressed"
+    compressed = _reuse(comp_dir, comp_digest)
+    if compressed is None:
+        report(f"{config.compression} compression", 0, 1)
+        (comp_dir / ".digest").unlink(missing_ok=True)
+        if config.compression == "fe":
+            result = compress_fe(phantom, config.fe_options(), progress=fe_progress)
+            write_fe_compression(result, comp_dir)
+            compressed = result.phantom
+        else:
+            compressed, comp_record = compress_simple(phantom, config.thickness_mm, config.view)
+            write_phantom(compressed, comp_dir)
+            atomic_write_json(comp_dir / "compression.json", comp_record)
+        atomic_write_bytes(comp_dir / ".digest", comp_digest.encode())
+    comp_record = json.loads((comp_dir / "compression.json").read_text())
+    report(f"{config.compression} compression", 1, 1)
     timings["compression_s"] = time.perf_counter() - t0
-    report("compression", 1, 1)
 
-    # 3. Projections.
-    verts = compressed.outer.vertices
-    bounds = np.stack([verts.min(axis=0), verts.max(axis=0)])
-    system = config.system
-    cc_system = (
-        system
-        if config.cc_pixel_mm is None
-        else replace(system, pixel_mm=float(config.cc_pixel_mm))
-    )
-    dbt_system = replace(system, pixel_mm=system.pixel_mm * config.dbt_binning)
-    views = [("cc", breast_views(cc_system, bounds, angles_deg=np.zeros(1))[0])]
-    sweep = breast_views(dbt_system, bounds)
-    views += [(f"dbt_{k:02d}", v) for k, v in enumerate(sweep)]
-    angles = [0.0, *system.angles_deg().tolist()]
-    proj_dir = out / "projections"
-    comp_digest = _digest({"params": params, "compression": comp_record["affine_matrix"]})
+    # 3. Path lengths of every imaged view, projected once (in the detector frame).
+    placed, bounds = imaging_frame(compressed)
+    modes = ("dm", "dbt") if config.dbt else ("dm",)
+    systems = {"dm": config.imaging, "dbt": _binned(config.imaging, config.dbt_binning)}
     t0 = time.perf_counter()
-    outputs = []
-    for k, ((name, view), angle) in enumerate(zip(views, angles, strict=True)):
-        path = proj_dir / f"{name}.npz"
-        digest = _digest({"c": comp_digest, "view": view.to_dict()})
-        if not _projection_is_current(path, digest):
-            lengths = project_phantom(compressed, view)
-            meta = {
-                "digest": digest,
-                "angle_deg": angle,
-                "surfaces": list(lengths),
-                "software": {"phantomgen": __version__},
-            }
-            save_projection(path, lengths, view, meta)
-        outputs.append(
-            {
-                "file": str(path.relative_to(out)),
-                "angle_deg": angle,
-                "shape": list(view.shape),
-                "pixel_mm": list(view.pixel_mm),
-            }
-        )
-        report("projections", k + 1, len(views))
+    outputs, view_files = [], {}
+    views_of = {mode: imaging_views(bounds, systems[mode], mode) for mode in modes}
+    n_views = sum(len(v) for v in views_of.values())
+    for mode in modes:
+        views = views_of[mode]
+        angles = systems[mode].geometry.angles_deg() if mode == "dbt" else [0.0]
+        view_files[mode] = []
+        for k, (view, angle) in enumerate(zip(views, angles, strict=True)):
+            path = out / "projections" / ("dm.npz" if mode == "dm" else f"dbt_{k:02d}.npz")
+            digest = _digest({"c": comp_digest, "view": view.to_dict()})
+            if not _projection_is_current(path, digest):
+                lengths = project_phantom(placed, view)
+                meta = {
+                    "digest": digest,
+                    "mode": mode,
+                    "angle_deg": float(angle),
+                    "surfaces": list(lengths),
+                    "frame": "detector frame: paddle normal +z (see imaging_frame)",
+                    "software": {"phantomgen": __version__},
+                }
+                save_projection(path, lengths, view, meta)
+            view_files[mode].append(path)
+            outputs.append(
+                {
+                    "file": str(path.relative_to(out)),
+                    "mode": mode,
+                    "angle_deg": float(angle),
+                    "shape": list(view.shape),
+                    "pixel_mm": list(view.pixel_mm),
+                }
+            )
+            report("path lengths", len(outputs), n_views)
     timings["projections_s"] = time.perf_counter() - t0
 
-    # 4. Images: DM at the native pitch, the DBT sweep at the binned pitch (DICOM + PNG).
+    # 4. Images from those path lengths: DM at the native pitch, DBT at the binned pitch.
+    t0 = time.perf_counter()
+    names = [s.name for s in placed.surfaces]
     images = {}
-    if config.imaging is not None:
-        t0 = time.perf_counter()
-        images = _images(out / "images", compressed, config, comp_digest, report)
-        timings["images_s"] = time.perf_counter() - t0
+    for mode in modes:
+        images[mode] = _image(
+            out / "images",
+            compressed,
+            systems[mode],
+            mode,
+            config.image_seed,
+            _digest(
+                {
+                    "c": comp_digest,
+                    "system": asdict(systems[mode]),
+                    "mode": mode,
+                    "seed": config.image_seed,
+                }
+            ),
+            lambda k, view, files=view_files[mode]: _load_lengths(files[k], names),
+            report,
+        )
+    timings["images_s"] = time.perf_counter() - t0
 
     doc = {
         "software": {
@@ -225,8 +299,18 @@ def run(
             "surfaces": {s.name: len(s.faces) for s in phantom.surfaces},
         },
         "compression": {
-            k: comp_record[k]
-            for k in ("thickness_reached_mm", "compression_ratio", "max_abs_relative_volume_change")
+            "state": compressed.compression.to_dict(),
+            **{
+                k: comp_record.get(k)
+                for k in (
+                    "thickness_reached_mm",
+                    "compression_ratio",
+                    "max_abs_relative_volume_change",
+                    "plate_force_N",
+                    "linear_solver",
+                    "checks",
+                )
+            },
         },
         "projections": outputs,
         "images": images,
@@ -236,31 +320,46 @@ def run(
     return doc
 
 
-def _images(folder: Path, compressed: SurfacePhantom, config: RunConfig, digest: str, report):
-    """DM (``dm_*``) + DBT (``dbt/``) of the compressed phantom, records ``dm.json`` and
-    ``dbt.json``; a mode is reused when its record has the same digest."""
-    from phantomgen.xray.imaging import ExposureSettings, simulate, write_images
+def _reuse(folder: Path, digest: str) -> SurfacePhantom | None:
+    """The phantom in ``folder`` if its ``.digest`` (written last) matches, else ``None``."""
+    stamp = folder / ".digest"
+    if not (stamp.is_file() and stamp.read_text() == digest):
+        return None
+    try:
+        return read_phantom(folder)
+    except PhantomgenError:  # damaged: made again
+        return None
 
-    system = config.imaging
-    dbt_geometry = replace(system.geometry, pixel_mm=system.geometry.pixel_mm * config.dbt_binning)
-    system = replace(system, geometry=dbt_geometry)
-    records = {}
-    for mode in ("dm", "dbt"):
-        stamp = _digest(
-            {"c": digest, "system": asdict(system), "mode": mode, "seed": config.image_seed}
-        )
-        meta_path = folder / f"{mode}.json"
-        if meta_path.is_file():
-            try:
-                old = json.loads(meta_path.read_text())
-            except json.JSONDecodeError:
-                old = {}
-            if old.get("digest") == stamp:
-                records[mode] = old
-                report(f"{mode} images (reused)", 1, 1)
-                continue
+
+def _binned(system: ImagingSystem, binning: int) -> ImagingSystem:
+    geometry = replace(system.geometry, pixel_mm=system.geometry.pixel_mm * binning)
+    return replace(system, geometry=geometry)
+
+
+def _load_lengths(path: Path, names: list[str]) -> np.ndarray:
+    """(s, rows, cols) float32 path lengths of one saved view, surfaces in ``names`` order."""
+    with np.load(path) as z:
+        return np.stack([z[n] for n in names])
+
+
+def _image(folder, compressed, system, mode, seed, stamp, lengths_of, report) -> dict:
+    """One mode's images and record (``images/{mode}.json``), reused when its digest matches."""
+    meta_path = folder / f"{mode}.json"
+    record = None
+    if meta_path.is_file():
+        try:
+            old = json.loads(meta_path.read_text())
+        except json.JSONDecodeError:
+            old = {}
+        record = old if old.get("digest") == stamp else None
+    if record is None:
         views, record = simulate(
-            compressed, system, mode, ExposureSettings(seed=config.image_seed), progress=report
+            compressed,
+            system,
+            mode,
+            ExposureSettings(seed=seed),
+            progress=report,
+            path_lengths_of=lengths_of,
         )
         files = write_images(
             views,
@@ -276,9 +375,14 @@ def _images(folder: Path, compressed: SurfacePhantom, config: RunConfig, digest:
             "software": {"phantomgen": __version__},
         }
         atomic_write_json(meta_path, record)
-        records[mode] = record
-    return {
-        mode: {k: r[k] for k in ("views", "total_mas", "entrance_air_kerma_mgy", "kvp", "spectrum")}
-        | {"record": f"images/{mode}.json"}
-        for mode, r in records.items()
-    }
+    report(f"{mode} images", 1, 1)
+    keep = (
+        "views",
+        "total_mas",
+        "entrance_air_kerma_mgy",
+        "mean_glandular_dose_mgy",
+        "kvp",
+        "spectrum",
+        "thickness_mm",
+    )
+    return {k: record[k] for k in keep} | {"record": f"images/{mode}.json"}

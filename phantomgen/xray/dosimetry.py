@@ -79,6 +79,7 @@ class DosimetryError(PhantomgenError):
 
 __all__ = [
     "DEFAULT_TABLE",
+    "DGN_TABLE_PROVENANCE",
     "ENERGY_CUTOFF_KEV",
     "ENERGY_RANGE_KEV",
     "DgnResult",
@@ -97,6 +98,89 @@ __all__ = [
 
 #: The shipped DgN table.
 DEFAULT_TABLE: Path = Path(__file__).with_name("data") / "dgn_table.npz"
+
+#: Where the shipped DgN table comes from and how it compares with published conversion
+#: factors (JSON-ready; for the image metadata).  The comparison numbers are those of
+#: ``python benchmarks/dgn_published.py`` (``benchmarks/results/dgn_published.json``);
+#: diff = 100 (ours / published - 1) in per cent.
+DGN_TABLE_PROVENANCE: dict = {
+    "origin": (
+        "phantomgen's own Monte Carlo (phantomgen.xray.dosimetry.dgn_monoenergetic); "
+        "not a published DgN table"
+    ),
+    "table": "phantomgen/xray/data/dgn_table.npz",
+    "built_by": "python tools/build_dgn_table.py (default --photons 250000)",
+    "photons_per_point": {"5 keV": 5_000_000, "6-7 keV": 1_000_000, "8-50 keV": 250_000},
+    "seed": 20240501,
+    "grid": {
+        "energies_kev": "5-50, 1 keV steps",
+        "thickness_mm": "20-110, 10 mm steps",
+        "glandular_fraction_by_weight": [0.0, 0.1, 0.25, 0.5, 0.75, 1.0],
+    },
+    "geometry": (
+        "semicircular (half-cylinder) breast, radius 100 mm; 1.45 mm ICRU-44 skin on top, "
+        "bottom and curved edge; homogeneous interior of Hammerstein glandular and adipose "
+        "tissue mixed by weight; parallel beam at normal incidence over the footprint; no "
+        "compression paddle or breast support"
+    ),
+    "physics": (
+        "photoelectric (local deposit, no fluorescence), bound incoherent with Klein-Nishina "
+        "angles, coherent with Thomson x F^2; xraydb (Elam) cross-sections; Woodcock tracking; "
+        "Boone's G-factor with Klein-Nishina mu_en"
+    ),
+    "normalization": (
+        "mGy mean glandular dose per mGy incident air kerma at the top surface, no "
+        "backscatter (NIST dry-air mu_en/rho)"
+    ),
+    "relative_standard_error": "<= 0.66 % at 8-50 keV, <= 1 % at 5 keV",
+    "comparison_with_published": {
+        "benchmark": "benchmarks/dgn_published.py",
+        "results": "benchmarks/results/dgn_published.json",
+        "diff_definition": "100 (ours / published - 1), per cent",
+        "dance2000_g": {
+            "what": (
+                "Dance et al. 2000 (Phys Med Biol 45:3225) g-factors, 50 % glandular, HVL "
+                "0.30-0.60 mm Al, 2-11 cm, vs our spectral DgN of a Mo/Mo 28 kVp spectrum "
+                "hardened with Al to the HVL (table values from a secondary transcription)"
+            ),
+            "n": 77,
+            "median_diff_pct": 7.98,
+            "median_abs_diff_pct": 7.98,
+            "max_abs_diff_pct": 19.0,
+            "diff_pct_range": [-3.9, 19.0],
+            "trend": "-3.9 to -0.1 at 2 cm, +0.6 to +2.2 at 3 cm, +11 to +19 at 11 cm",
+        },
+        "dance_s": {
+            "what": (
+                "s-factors Mo/Rh 1.017, Rh/Rh 1.061, W/Rh 1.042 (Dance et al. 2000) and W/Ag "
+                "1.042 (Dance et al. 2009, Phys Med Biol 54:4361) vs our DgN ratio to Mo/Mo of "
+                "the same HVL (median over 26-32 kVp and 30-80 mm)"
+            ),
+            "n": 4,
+            "median_diff_pct": 2.8,
+            "median_abs_diff_pct": 2.8,
+            "max_abs_diff_pct": 5.25,
+            "diff_pct_range": [1.94, 5.25],
+        },
+        "dance_g_times_s": {
+            "what": (
+                "g (interpolated at the spectrum's HVL) x s vs our DgN for Mo/Rh, Rh/Rh, W/Rh, "
+                "W/Ag spectra at 26-32 kVp, 3-8 cm, 50 % glandular"
+            ),
+            "n": 78,
+            "median_diff_pct": 10.98,
+            "median_abs_diff_pct": 10.98,
+            "max_abs_diff_pct": 22.91,
+            "diff_pct_range": [-0.4, 22.91],
+        },
+        "not_found": [
+            "Boone 1999 (Radiology 213:23) monoenergetic and spectral DgN tables",
+            "Boone 2002 (Med Phys 29:869) DgN fits",
+            "Nosratieh et al. 2015 (Phys Med Biol 60:7179) DgN tables",
+            "Dance et al. 2000 c-factors",
+        ],
+    },
+}
 
 #: Photon energies the Monte Carlo accepts, keV (f0 tables hold to q = 6 /Å, i.e. ~74 keV).
 ENERGY_RANGE_KEV: tuple[float, float] = (2.0, 70.0)

@@ -254,3 +254,41 @@ def test_cli_compress_fe_and_compare(breast, tmp_path):
     assert table["imaging"]["fe"]["breast_area_detector_mm2"] > 0
     assert (cmp_out / "comparison.png").read_bytes()[:4] == b"\x89PNG"
     assert (cmp_out / "simple" / "compression.json").is_file()
+
+
+def test_checks_are_measured_before_the_squeeze_and_can_fail(cc_half):
+    """The FE figures are not true by construction: measured, limited, and they can fail."""
+    from phantomgen.compress.fe import FECheckError, _raise_failed_checks, carrying_checks
+
+    h, res = cc_half
+    c = res.record["checks"]
+    target = 0.5 * h
+    assert c["failed"] == []
+    # the carried surface pokes out of the coarse mesh: thicker than the plates before the
+    # squeeze, by at most the two pushes
+    assert c["thickness_before_squeeze_mm"] > target
+    assert c["thickness_excess_before_squeeze_mm"] <= 2 * c["max_push_mm"] + 1e-9
+    assert 0 < c["squeezed_fraction"] < 1 and c["squeezed_vertices"] > 0
+    assert 0 < c["smoothing_rms_mm"] <= c["smoothing_max_mm"]
+    assert c["chest_wall_vertices"] > 0 and 0 <= c["chest_wall_drift_mm"] < 2.5
+
+    # the same function on made-up figures past each limit names every failure
+    ref = [np.array([[0.0, 0, 0], [10.0, 0, 0], [5.0, 0, 30.0]])]
+    carried = [ref[0] + [0.0, 0.0, 0.0]]
+    final = [ref[0] + [3.0, 0.0, 0.0]]  # the chest-wall vertex drifted 3 mm off x = 0
+    squeeze = {"points_moved": 2, "max_penetration_mm": [4.0, 0.5]}
+    info = {"smoothing_max_mm": 1.5, "smoothing_rms_mm": 0.2}
+    opts = FEOptions(thickness_mm=20.0)
+    bad = carrying_checks(ref, carried, final, np.array([0.0, 0, 1]), 20.0, squeeze, info, opts)
+    assert bad["thickness_before_squeeze_mm"] == pytest.approx(30.0)
+    assert set(bad["failed"]) == {
+        "max_push_mm",
+        "squeezed_fraction",
+        "smoothing_max_mm",
+        "chest_wall_drift_mm",
+        "thickness_excess_before_squeeze_mm",
+    }
+    with pytest.raises(FECheckError, match="max_push_mm = 4"):
+        _raise_failed_checks(bad)
+    with pytest.raises(CompressionError, match="max_push_mm"):
+        FEOptions(thickness_mm=20.0, max_push_mm=0.0)

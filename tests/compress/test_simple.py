@@ -64,7 +64,8 @@ def test_compressed_state_matches_the_surfaces(nested_phantom):
     for view, angle in (("cc", 0.0), ("mlo", 45.0)):
         out, rec = compress_simple(nested_phantom, 50.0, view)
         st = out.compression
-        assert (st.model, st.view, st.angle_deg, st.force_n) == ("simple", view.upper(), angle, None)
+        got = (st.model, st.view, st.angle_deg, st.force_n)
+        assert got == ("simple", view.upper(), angle, None)
         za = out.outer.vertices @ np.asarray(st.axis)
         assert za.min() == pytest.approx(st.support_mm, abs=1e-9)
         assert za.max() == pytest.approx(st.paddle_mm, abs=1e-9)

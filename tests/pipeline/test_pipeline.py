@@ -16,7 +16,9 @@ COARSE_IMAGING = ImagingSystem("coarse-test", "phantomgen", "test", COARSE, dm_p
 
 @pytest.fixture
 def config():
-    return RunConfig(thickness_mm=40.0, system=COARSE, dbt_binning=2, imaging=COARSE_IMAGING)
+    return RunConfig(
+        compression="simple", thickness_mm=40.0, dbt_binning=2, imaging=COARSE_IMAGING
+    )
 
 
 def test_run_writes_everything_and_resumes(tmp_path, nested_phantom, config):
@@ -36,7 +38,7 @@ def test_run_writes_everything_and_resumes(tmp_path, nested_phantom, config):
     assert saved["parameters"]["subject"] == record
     assert (tmp_path / "compressed" / "compression.json").is_file()
 
-    with np.load(tmp_path / "projections" / "cc.npz") as z:
+    with np.load(tmp_path / "projections" / "dm.npz") as z:
         meta = json.loads(str(z["meta"]))
         assert meta["surfaces"] == ["breast", "interior", "fgt25"]
         cc_breast = z["breast"].copy()
@@ -47,6 +49,8 @@ def test_run_writes_everything_and_resumes(tmp_path, nested_phantom, config):
     assert (tmp_path / "images" / "dm.png").is_file()
     assert len(list((tmp_path / "images" / "dbt").glob("*_for_processing.dcm"))) == 5
     assert doc["images"]["dbt"]["views"] == 5 and doc["images"]["dm"]["total_mas"] > 0
+    assert doc["compression"]["state"]["view"] == "CC"
+    assert doc["parameters"]["compression"] == "simple"
 
     def stamps():
         return {
@@ -95,3 +99,69 @@ def test_projection_matches_direct_call(tmp_path, nested_phantom, config):
     )
     np.testing.assert_array_equal(stored, direct)
     assert doc["projections"][1]["angle_deg"] == pytest.approx(-25.0)
+
+
+def test_images_come_from_the_saved_path_lengths(tmp_path, nested_phantom, config, monkeypatch):
+    """One projection pass: the imaging chain never projects again."""
+    import phantomgen.xray.imaging as imaging
+
+    def no_projection(*args, **kwargs):
+        raise AssertionError("the imaging chain projected again")
+
+    monkeypatch.setattr(imaging, "stacked_path_lengths", no_projection)
+    doc = run(tmp_path, lambda: nested_phantom, {"kind": "test"}, config)
+    assert doc["images"]["dm"]["views"] == 1 and doc["images"]["dbt"]["views"] == 5
+
+
+def test_mlo_and_no_dbt(tmp_path, nested_phantom):
+    import pydicom
+
+    cfg = RunConfig(
+        compression="simple", thickness_mm=40.0, view="mlo", dbt=False, imaging=COARSE_IMAGING
+    )
+    doc = run(tmp_path, lambda: nested_phantom, {"kind": "test"}, cfg)
+    assert set(doc["images"]) == {"dm"} and len(doc["projections"]) == 1
+    ds = pydicom.dcmread(tmp_path / "images" / "dm_for_processing.dcm")
+    assert ds.ViewPosition == "MLO"
+    assert float(ds.BodyPartThickness) == pytest.approx(40.0)
+    assert doc["compression"]["state"]["angle_deg"] == 45.0
+
+
+def test_bad_settings_are_named():
+    from phantomgen.pipeline.run import RunConfigError
+
+    with pytest.raises(RunConfigError, match="no force"):
+        RunConfig(compression="simple", thickness_mm=None, force_n=100.0)
+    with pytest.raises(RunConfigError, match="exactly one"):
+        RunConfig(thickness_mm=None)
+    with pytest.raises(RunConfigError, match="view"):
+        RunConfig(view="ml")
+
+
+@pytest.mark.slow
+def test_fe_is_the_default_and_resumes(tmp_path):
+    import trimesh
+
+    from phantomgen.compress.fe import FEOptions
+    from phantomgen.core.phantom import Surface, SurfacePhantom
+
+    m = trimesh.creation.box(extents=(50.0, 50.0, 50.0)).subdivide().subdivide()
+    box = SurfacePhantom(
+        (Surface("breast", m.vertices + [25.0, 0.0, 0.0], m.faces, "adipose", None),)
+    )
+
+    cfg = RunConfig(
+        thickness_mm=40.0,
+        dbt=False,
+        imaging=COARSE_IMAGING,
+        fe=FEOptions(thickness_mm=1.0, target_tets=3000),
+    )
+    assert cfg.compression == "fe"
+    doc = run(tmp_path, lambda: box, {"kind": "test"}, cfg)
+    state = doc["compression"]["state"]
+    assert state["model"] == "fe" and state["thickness_mm"] == 40.0
+    assert state["force_n"] > 0 and state["contact_area_mm2"] > 0
+    assert (tmp_path / "compressed" / "fe_mesh.vtu").is_file()
+    mtime = (tmp_path / "compressed" / "compression.json").stat().st_mtime_ns
+    run(tmp_path, lambda: box, {"kind": "test"}, cfg)  # FE reused
+    assert (tmp_path / "compressed" / "compression.json").stat().st_mtime_ns == mtime
