@@ -31,7 +31,7 @@ Like with like
   at T = 30–80 mm and a few kVp; its median and range are compared with Dance's single value.
 * % difference = 100 (ours / published − 1).
 
-Optional Monte Carlo diagnostic (default on, ``--no-mc`` skips it, ~1–2 min on one core):
+Optional Monte Carlo diagnostic (default on, ``--no-mc`` skips it, ~15 s on one core):
 fresh runs of :func:`phantomgen.xray.dosimetry.dgn_monoenergetic` (1 keV steps, 5 keV to the
 kVp, kerma-weighted over the Mo/Mo spectrum as ``spectral_dgn`` does) at a few g-table points
 with (a) the table's model (1.45 mm skin), (b) 4 mm skin and (c) a 5 mm adipose shell instead of
@@ -45,6 +45,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import statistics
 import sys
 import time
 from pathlib import Path
@@ -298,6 +299,8 @@ def g_table_smoothness():
 
 
 def compare_s():
+    import numpy as np
+
     rows_s, rows_gs = [], []
     for label, s_pub, src, (targ, filt, mm), kvps in S_FACTORS:
         ratios = []
@@ -314,9 +317,7 @@ def compare_s():
                     rows_gs.append(
                         {
                             "quantity": f"g x s, {label}",
-                            "spectrum": (
-                                f"{targ}/{filt} {1000 * mm:g} um, 0.5 mm Be, {kvp:g} kVp"
-                            ),
+                            "spectrum": (f"{targ}/{filt} {1000 * mm:g} um, 0.5 mm Be, {kvp:g} kVp"),
                             "hvl_mm_al": round(hvl, 4),
                             "thickness_cm": t_cm,
                             "glandular_fraction": GLANDULAR_FRACTION,
@@ -330,8 +331,6 @@ def compare_s():
                             "source": f"dance2000_g + {src}",
                         }
                     )
-        import numpy as np
-
         r = np.array(ratios)
         med = float(np.median(r))
         rows_s.append(
@@ -482,9 +481,7 @@ def main(argv=None) -> dict:
                 "(+ Al); spread = (max - min) / value at 28 kVp"
             ),
             "max_spread_pct": max(s["spread_pct_of_28kvp"] for s in spread),
-            "median_spread_pct": sorted(s["spread_pct_of_28kvp"] for s in spread)[
-                len(spread) // 2
-            ],
+            "median_spread_pct": statistics.median(s["spread_pct_of_28kvp"] for s in spread),
             "points": spread,
         },
     }

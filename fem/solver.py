@@ -519,51 +519,48 @@ def _result(system, cons_obj, u, load, active, ev, history, converged, state_pat
     )
 
 
-class _StepFailed(Exception):
-    residuals: list = []
+def _is_int(v) -> bool:
+    return isinstance(v, numbers.Integral) and not isinstance(v, bool)
 
 
-def solve(
-    problem: Problem,
-    *,
-    steps: int = 10,
-    max_steps: int = 200,
-    min_dload: float = 1e-4,
-    max_dload: float | None = None,
-    max_iter: int = 25,
-    easy_iterations: int = 5,
-    tol: float = 1e-8,
-    energy_tol: float = 1e-12,
-    linear: str = "auto",
-    line_search: bool = True,
-    predictor: bool = True,
-    mixed: bool = True,
-    progress: Callable[[dict], None] | None = None,
-    checkpoint: str | os.PathLike | None = None,
-    stop: Callable[[dict], bool] | None = None,
-) -> Result:
-    """Solve ``problem`` by Newton–Raphson with line search and adaptive load steps.
+def _is_real(v) -> bool:
+    return isinstance(v, numbers.Real) and not isinstance(v, bool) and math.isfinite(v)
+
+
+@dataclass(frozen=True)
+class NewtonOptions:
+    """Settings of the Newton iteration and the adaptive load stepping of :func:`solve`.
+
+    The load factor runs 0 → 1 and is dimensionless, so are all step sizes and tolerances
+    here (tolerances are relative to the force and energy scales of the step).
 
     Parameters
     ----------
     steps : int
-        Initial number of equal load steps (the first step is 1/steps).
+        Initial number of equal load steps: the first step is 1/steps (≥ 1).
     max_steps : int
-        Most step attempts (accepted + cut back) before giving up.
-    min_dload, max_dload : float
-        Smallest step before giving up; largest step (default 2/steps).
+        Most step attempts, accepted and cut back, before the solve gives up (≥ 1).
+    min_dload : float
+        Smallest load step, in load-factor units; a cut below it ends the solve (> 0).
+    max_dload : float or None
+        Largest load step the growth may reach (> 0); None: 2/steps.
     max_iter : int
-        Newton iterations per step before the step is cut back.
+        Newton iterations per step before the step is cut back (≥ 1).
     easy_iterations : int
-        A step that converges in at most this many iterations grows the next by 1.5.
+        A step that converges in at most this many iterations grows the next by
+        ``grow_factor`` (≥ 0).
     tol : float
-        Force tolerance: ‖r_free‖ ≤ tol · ‖f_int‖ (f_int includes the support reactions).
+        Force tolerance: ‖r_free‖ ≤ tol · ‖f_int‖ (f_int includes the support reactions)
+        (> 0).
     energy_tol : float
-        Energy tolerance: |Δu·r| ≤ energy_tol · |Δu₀·r₀| of the step.
-    linear : {"auto", "direct", "pardiso", "scipy", "cg"}
-        Linear solver (see :func:`fem.linear.make_linear_solver`).
+        Energy tolerance: |Δu·r| ≤ energy_tol · its largest value in the step (> 0).
+    cut_factor : float
+        A failed step is retried with its load step times this, in (0, 1).
+    grow_factor : float
+        Growth of the load step after an easy step (≥ 1).
     line_search : bool
-        Backtrack when an element would invert or the residual grows a thousandfold.
+        Backtrack when the residual grows a thousandfold (an element about to invert is
+        always backtracked).
     predictor : bool
         Start each step from the last increment extrapolated to the new load.
     mixed : bool
@@ -576,6 +573,666 @@ def solve(
         nodes are released after every iteration (semi-smooth active set) until a released
         node re-enters, then only near equilibrium.  ``False``: displacement-only Newton and
         the conservative release (the earlier behaviour, kept for comparison).
+
+    Raises
+    ------
+    FEMError
+        For a value out of range or of the wrong type; the message names the option.
+    """
+
+    steps: int = 10
+    max_steps: int = 200
+    min_dload: float = 1e-4
+    max_dload: float | None = None
+    max_iter: int = 25
+    easy_iterations: int = 5
+    tol: float = 1e-8
+    energy_tol: float = 1e-12
+    cut_factor: float = 0.5
+    grow_factor: float = 1.5
+    line_search: bool = True
+    predictor: bool = True
+    mixed: bool = True
+
+    def __post_init__(self):
+        checks = [
+            ("steps", _is_int(self.steps) and self.steps >= 1, "an integer ≥ 1"),
+            ("max_steps", _is_int(self.max_steps) and self.max_steps >= 1, "an integer ≥ 1"),
+            ("max_iter", _is_int(self.max_iter) and self.max_iter >= 1, "an integer ≥ 1"),
+            (
+                "easy_iterations",
+                _is_int(self.easy_iterations) and self.easy_iterations >= 0,
+                "an integer ≥ 0",
+            ),
+            ("min_dload", _is_real(self.min_dload) and self.min_dload > 0, "a number > 0"),
+            (
+                "max_dload",
+                self.max_dload is None or (_is_real(self.max_dload) and self.max_dload > 0),
+                "None or a number > 0",
+            ),
+            ("tol", _is_real(self.tol) and self.tol > 0, "a number > 0"),
+            ("energy_tol", _is_real(self.energy_tol) and self.energy_tol > 0, "a number > 0"),
+            (
+                "cut_factor",
+                _is_real(self.cut_factor) and 0 < self.cut_factor < 1,
+                "a number in (0, 1)",
+            ),
+            ("grow_factor", _is_real(self.grow_factor) and self.grow_factor >= 1, "a number ≥ 1"),
+        ]
+        checks += [(k, isinstance(getattr(self, k), bool), "True or False") for k in _SWITCHES]
+        for name, ok, need in checks:
+            if not ok:
+                raise FEMError(f"NewtonOptions.{name} must be {need}, got {getattr(self, name)!r}")
+
+    @property
+    def dload_limit(self) -> float:
+        """Largest load step: ``max_dload``, or 2/steps when it is None."""
+        return 2.0 / self.steps if self.max_dload is None else self.max_dload
+
+
+_SWITCHES = ("line_search", "predictor", "mixed")
+
+
+class _StepFailed(Exception):
+    """A load step that did not converge; ``residuals`` are its relative force norms."""
+
+    def __init__(self, message: str, residuals=()):
+        super().__init__(message)
+        self.residuals = list(residuals)
+
+
+@dataclass(frozen=True)
+class _State:
+    """A converged state: load factor, displacement (n, 3) mm, contact sets p × (n,) bool,
+    the evaluation there (see :meth:`_System.evaluate`) and the nodal J̄ (n,) or None."""
+
+    load: float
+    u: np.ndarray
+    active: list
+    ev: dict
+    Jb: np.ndarray | None = None
+
+
+def _update_active(planes, candidates, gap_tol, x, load, active, r=None, ref=1.0, *,
+                   touch=False, release=True):
+    """Contact sets after adding penetrating candidates and releasing tensile contact nodes.
+
+    Parameters
+    ----------
+    planes : sequence of RigidPlane
+        The p planes.
+    candidates : (k,) int
+        Nodes that may come into contact.
+    gap_tol : (n,) float, mm
+        Penetration tolerated at an inactive node; with ``touch`` a node within it of the
+        plane (from either side) is added too.
+    x : (n, 3) float, mm
+        Deformed positions.
+    load : float
+        Load factor (where the planes are).
+    active : sequence of p (n,) bool
+        Current sets; not modified.
+    r : (n, 3) float, mN, or None
+        Residual in global axes: r·normal is a contact node's normal force, compressive
+        > 0.  None: add only.
+    ref : float, mN
+        Force scale: a node is released when r·normal < −1e-10 · ref.
+    release : bool
+        Whether tensile nodes are released.
+
+    Returns
+    -------
+    active : list of p (n,) bool
+    changed : bool
+        Whether any node was added or released.
+    """
+    changed = False
+    new = []
+    for p, a in zip(planes, active, strict=True):
+        a = a.copy()
+        c = candidates
+        g = p.gap(x[c], load)
+        add = c[(g < (gap_tol[c] if touch else -gap_tol[c])) & ~a[c]]
+        if r is not None and release:
+            ids = np.flatnonzero(a)
+            lam = r[ids] @ np.asarray(p.normal)
+            rel = ids[lam < -1e-10 * ref]
+        else:
+            rel = np.zeros(0, np.int64)
+        if len(add) or len(rel):
+            changed = True
+        a[add] = True
+        a[rel] = False
+        new.append(a)
+    return new, changed
+
+
+def _track_released(active, previous, released):
+    """Accumulate the nodes released from contact, per plane.
+
+    ``active``, ``previous`` and ``released`` are p (n,) bool each.  Returns the updated
+    released sets and whether a node released earlier came back (the set cycles, so the
+    step should fall back to releasing only near equilibrium).
+    """
+    cycled = False
+    out = []
+    for a, b, rl in zip(active, previous, released, strict=True):
+        cycled = cycled or bool((a & ~b & rl).any())
+        out.append(rl | (b & ~a))
+    return out, cycled
+
+
+def _linearized(ev):
+    """The evaluation with the residual Newton linearizes: the mixed one when J̄ is
+    independent (``ev["rm"]``), else the displacement formulation's."""
+    return {**ev, "r": ev["rm"]} if "rm" in ev else ev
+
+
+def _in_frames(v, R, rotated):
+    """(n, 3) vectors expressed in the nodal frames R (n, 3, 3); unchanged if none rotates."""
+    return np.einsum("nij,nj->ni", R, v) if rotated.any() else v
+
+
+def _free_norm(r, free):
+    """2-norm of r (n, 3) over the free local dofs ``free`` (n, 3) bool."""
+    return np.linalg.norm(np.where(free, r, 0.0))
+
+
+def _free_residual(ev, R, rotated, free):
+    """Norm mN of the Newton residual on the free dofs in the nodal frames."""
+    return _free_norm(_in_frames(_linearized(ev)["r"], R, rotated), free)
+
+
+def _reference_force(system, ev, load):
+    """Force scale mN of the relative residual: ‖f_int‖ (reactions included), the external
+    load, or a floor (so an unloaded step does not divide by zero)."""
+    return max(
+        np.linalg.norm(ev["fint"]),
+        np.linalg.norm(load * system.fext),
+        1e-12 * system.force_scale,
+    )
+
+
+def _along(Jb, dJb, t):
+    """J̄ + t ΔJ̄ (n,), or None in the displacement-only Newton."""
+    return None if Jb is None else Jb + t * dJb
+
+
+def _trial(system, u, du, Jb, dJb, load, t):
+    """Evaluation without tangent at u + t Δu (and J̄ + t ΔJ̄)."""
+    return system.evaluate(u + t * du, load, tangent=False, Jbar=_along(Jb, dJb, t))
+
+
+def _extrapolate(u, u_prev, dload, dload_prev):
+    """Predictor (n, 3) mm: the last converged increment u − u_prev (over ``dload_prev``)
+    scaled to the new load step ``dload``."""
+    return u + (dload / dload_prev) * (u - u_prev)
+
+
+def _start_point(system, cons, load, start, u_pred, gap_tol):
+    """First iterate of a load step and its contact sets.
+
+    Starts from ``u_pred`` (n, 3) mm (or the converged ``start.u``); a predictor that
+    inverts an element is halved, then dropped.  Nodes touching or penetrating a plane
+    there join the contact sets.  Returns (u, active, changed, evaluation with tangent).
+    """
+    s = system
+    planes = s.problem.planes
+    u0 = start.u
+    u = u0.copy() if u_pred is None else u_pred.copy()
+    ev = s.evaluate(u, load, tangent=True, Jbar=start.Jb)
+    if not ev["valid"] and u_pred is not None:  # extrapolation went too far: shorten it
+        for w in (0.5, 0.0):
+            u = u0 + w * (u_pred - u0)
+            ev = s.evaluate(u, load, tangent=True, Jbar=start.Jb)
+            if ev["valid"]:
+                break
+    if not ev["valid"]:
+        raise _StepFailed("inverted element at the start of the step")
+    act, changed = _update_active(
+        planes, cons.candidates, gap_tol, s.X + u, load, start.active, touch=True
+    )
+    return u, act, changed, ev
+
+
+def _constrained_system(pattern, loc, ev, cons, delta, cons_max, mixed):
+    """Newton matrix and right-hand side with the constrained local dofs eliminated.
+
+    Parameters
+    ----------
+    pattern : Pattern
+    loc : dict
+        Residual ``r`` (n, 3) mN and blocks ``Kb``, ``Bb`` in the nodal frames.
+    ev : dict
+        The evaluation (``Dinv``, and ``rc`` (n,) mm³ when ``mixed``).
+    cons : (n, 3) bool
+        Constrained local dofs.
+    delta : (n, 3) float, mm
+        Their required increments (0 elsewhere); ``cons_max`` = max |delta|.
+    mixed : bool
+        Whether J̄ is independent (second block row's residual −r_c).
+
+    Returns
+    -------
+    data : (nnz,) float
+        Upper-triangle CSR data with constrained rows/columns replaced by a scaled identity.
+    rhs : (size,) float
+    constrained : (size,) bool
+    """
+    n = len(cons)
+    data = pattern.csr_data(loc["Kb"], loc.get("Bb"), ev.get("Dinv"))
+    cu = np.zeros(pattern.size, bool)
+    cu[: 3 * n] = cons.ravel()
+    dvec = np.zeros(pattern.size)
+    dvec[: 3 * n] = delta.ravel()
+    rhs = np.zeros(pattern.size)
+    rhs[: 3 * n] = -loc["r"].ravel()
+    if mixed:
+        rhs[3 * n :] = -ev["rc"]
+    if cons_max > 0:  # move the known increments to the right-hand side
+        rhs -= pattern.sym_matvec(data, dvec)
+    # the identity rows get the matrix's own scale so that the pivots stay balanced
+    scale = float(np.mean(np.abs(data[pattern.diag[: 3 * n]])))
+    rhs[cu] = scale * dvec[cu]
+    return pattern.constrain(data, cu, scale), rhs, cu
+
+
+def _pressure_increment(pattern, data, xsol, rhs, Dinv, Va, rc):
+    """Nodal ΔJ̄ (n,) and the pressure's share Δp·r_c of the step's work.
+
+    From the second block row B Δu − D⁻¹ Δp = −r_c, independent of the linear solver (CG
+    back-ends return Δu only): Δp from Δu, then ΔJ̄ = D⁻¹ Δp / V_a.  ``Dinv``, ``Va`` (mm³)
+    and ``rc`` (mm³) are (n,); ``data`` and ``rhs`` those of :func:`_constrained_system`.
+    """
+    n3 = 3 * len(Dinv)
+    z = np.zeros(pattern.size)
+    z[:n3] = xsol[:n3]
+    dp = (pattern.sym_matvec(data, z)[n3:] - rhs[n3:]) / Dinv
+    return Dinv * dp / Va, float(dp @ rc)
+
+
+def _newton_direction(system, lin, loc, ev, R, rotated, cons, delta, cons_max, fr, u, mixed):
+    """Solve one Newton system.
+
+    Parameters: the evaluation ``ev`` and its rotated parts ``loc`` (see
+    :func:`_constrained_system`), nodal frames R (n, 3, 3) with ``rotated`` (n,) bool,
+    constrained local dofs ``cons`` (n, 3) and their increments ``delta`` (n, 3) mm, the
+    relative residual ``fr`` (sets the inexact solver's forcing term), the iterate u (n, 3)
+    mm.
+
+    Returns
+    -------
+    du : (n, 3) float, mm
+        Increment in global axes.
+    dJb : (n,) float or None
+        Increment of the independent nodal volume ratios (``mixed`` only).
+    work : float, µJ
+        Δu·r over the free dofs (+ Δp·r_c): the energy norm of the step.
+    """
+    s, pat, n = system, system.pattern, system.n
+    datac, rhs, cu = _constrained_system(pat, loc, ev, cons, delta, cons_max, mixed)
+    try:
+        # inexact Newton: a solver that can (PARDISO reusing a factorization) stops at a
+        # forcing term proportional to the residual, which keeps the convergence quadratic
+        # (Eisenstat & Walker 1996, choice η ~ ‖r‖)
+        rtol = float(np.clip(1e-2 * fr, 1e-12, 1e-4))
+        xsol = lin.solve(datac, rhs, {"x": s.X + u, "R": R, "cons": cu, "rtol": rtol})
+    except (np.linalg.LinAlgError, RuntimeError) as e:
+        raise _StepFailed(f"linear solve failed: {e}") from e
+    if not np.isfinite(xsol).all():
+        raise _StepFailed("linear solve returned NaN")
+    dloc = xsol[: 3 * n].reshape(n, 3)
+    du = np.einsum("nji,nj->ni", R, dloc) if rotated.any() else dloc
+    work = float(np.sum(np.where(~cons, dloc * loc["r"], 0.0)))
+    dJb = None
+    if mixed:
+        dJb, dwork = _pressure_increment(pat, datac, xsol, rhs, ev["Dinv"], s.Va, ev["rc"])
+        work += dwork
+    return du, dJb, work
+
+
+def _contact_step_limit(planes, active, candidates, x, du, h, load, depth=0.2, eta_min=0.05):
+    """Step length that lets no free candidate enter a plane deeper than ``depth`` · h.
+
+    Nodes then join the contact set with small corrections instead of being pushed back
+    through their neighbours.
+
+    Parameters
+    ----------
+    planes : sequence of RigidPlane
+    active : sequence of (n,) bool
+        Contact sets (their nodes are constrained, so not limited).
+    candidates : (k,) int
+        Nodes that may come into contact.
+    x, du : (k, 3) float, mm
+        The candidates' positions and Newton increments.
+    h : (k,) float, mm
+        Their edge lengths.
+    load : float
+        Load factor.
+    depth, eta_min : float
+        Allowed depth per iteration (edge lengths) and the smallest step length returned.
+
+    Returns
+    -------
+    eta : float in [eta_min, 1]
+    """
+    eta = 1.0
+    lim = -depth * h
+    for p, a in zip(planes, active, strict=True):
+        free_c = ~a[candidates]
+        g0 = p.gap(x, load)
+        dg = du @ np.asarray(p.normal)
+        hit = free_c & (g0 + dg < lim) & (dg < 0) & (g0 > lim)
+        if hit.any():
+            eta = min(eta, float(np.min((lim[hit] - g0[hit]) / dg[hit])))
+    return max(eta, eta_min)
+
+
+def _accept_step(evaluate, rnorm, eta, r_now, search=True, max_halvings=8, growth=1e3,
+                 max_backtracks=4):
+    """Step length along the Newton direction and the evaluation there.
+
+    The step is halved while an element inverts (more than ``max_halvings`` halvings: the
+    step fails).  Then, with ``search``, it is halved (at most ``max_backtracks`` times)
+    while the residual exceeds ``growth`` times the current one: a safeguard only —
+    nearly incompressible Newton steps often raise the potential at first (second-order
+    volume error times κ) yet converge quadratically, so the full step is usually kept.
+
+    Parameters
+    ----------
+    evaluate : callable(float) -> dict
+        Evaluation at step length t (``"valid"``: no inverted element).
+    rnorm : callable(dict) -> float
+        Residual norm of an evaluation, mN.
+    eta : float
+        Initial step length.
+    r_now : float
+        Residual norm at the current iterate, mN.
+
+    Returns
+    -------
+    eta : float
+    ev : dict
+        ``evaluate(eta)``.
+    """
+    tries = 0
+    while True:
+        ev = evaluate(eta)
+        if ev["valid"]:
+            break
+        eta *= 0.5
+        tries += 1
+        if tries > max_halvings:
+            raise _StepFailed("an element inverts along the Newton direction")
+    if search:
+        for _ in range(max_backtracks):
+            if rnorm(ev) <= growth * r_now:
+                break
+            evn = evaluate(0.5 * eta)
+            if not evn["valid"]:
+                break
+            eta, ev = 0.5 * eta, evn
+    return eta, ev
+
+
+def _stagnates(residuals) -> bool:
+    """After 9 iterations: the last four residuals are not below half the four before."""
+    return len(residuals) >= 9 and min(residuals[-4:]) > 0.5 * max(residuals[-8:-4])
+
+
+def _newton(system, cons, lin, load, start, u_pred, *, opts, semismooth):
+    """Newton iteration of one load step, from the converged ``start`` to ``load``.
+
+    Parameters
+    ----------
+    system : _System
+    cons : _Constraints
+    lin : linear solver (see :func:`fem.linear.make_linear_solver`)
+    load : float
+        Target load factor.
+    start : _State
+        Last converged state (its ``Jb`` is None for the displacement-only Newton).
+    u_pred : (n, 3) float, mm, or None
+        Predicted displacement at ``load``.
+    opts : NewtonOptions
+    semismooth : bool
+        Release tensile contact nodes after every iteration until a released node comes
+        back (meaningful with the mixed Newton's early reactions); else only near
+        equilibrium.
+
+    Returns
+    -------
+    state : _State
+        The converged state at ``load``.
+    iterations : int
+        Newton iterations (linear solves).
+    residuals, energies : list of float
+        Relative force norm per iteration and relative energy norm per linear solve.
+
+    Raises
+    ------
+    _StepFailed
+        Divergence, stagnation, an inverted element, a failed linear solve, or no
+        convergence in ``opts.max_iter`` iterations.
+    """
+    s, pat, n = system, system.pattern, system.n
+    planes, cand = s.problem.planes, cons.candidates
+    gap_tol = 1e-6 * s.h  # (n,) mm: penetration allowed at inactive nodes
+    u, act, changed0, ev = _start_point(s, cons, load, start, u_pred, gap_tol)
+    Jb = None if start.Jb is None else start.Jb.copy()
+    cautious = not semismooth
+    released = [np.zeros(n, bool) for _ in act]
+    residuals, energies = [], []
+    e0 = None
+    for it in range(opts.max_iter):
+        R, rot, c, tgt = cons.build(act, load, u)
+        free = ~c
+        delta = np.where(c, tgt - _in_frames(u, R, rot), 0.0)
+        cons_max = np.abs(delta).max() if delta.size else 0.0
+        ref = _reference_force(s, ev, load)
+        r_now = _free_residual(ev, R, rot, free)
+        fr = fr_newton = r_now / ref
+        if Jb is not None:  # the displacement formulation's residual must converge too
+            fr = max(fr, _free_norm(_in_frames(ev["r"], R, rot), free) / ref)
+        residuals.append(float(fr))
+        if not np.isfinite(fr) or fr > 1e8:
+            raise _StepFailed(f"residual diverged ({fr:.3g})")
+        e_ok = not energies or energies[-1] <= opts.energy_tol
+        if fr <= opts.tol and cons_max <= 1e-10 * s.L and e_ok and (it > 0 or not changed0):
+            return _State(load, u, act, ev, Jb), it, residuals, energies
+        if "Kb" not in ev:
+            ev = s.evaluate(u, load, tangent=True, Jbar=Jb)
+        loc = _rotate(_linearized(ev), R, rot, pat)
+        du, dJb, work = _newton_direction(
+            s, lin, loc, ev, R, rot, c, delta, cons_max, fr_newton, u, Jb is not None
+        )
+        # energy norm relative to the largest so far in the step, at least the work of a
+        # residual at tolerance over the body size (so a step that starts converged stays so)
+        en = abs(work)
+        e0 = max(en, opts.tol * ref * s.L) if e0 is None else max(e0, en)
+        energies.append(en / e0)
+        eta = _contact_step_limit(planes, act, cand, s.X[cand] + u[cand], du[cand], s.h[cand], load)
+        # (no residual safeguard while a constraint increment is applied: the free-dof
+        # residual alone does not measure that step)
+        eta, ev = _accept_step(
+            partial(_trial, s, u, du, Jb, dJb, load),
+            partial(_free_residual, R=R, rotated=rot, free=free),
+            eta,
+            r_now,
+            search=opts.line_search and cons_max <= 1e-10 * s.L,
+        )
+        u = u + eta * du
+        Jb = _along(Jb, dJb, eta)
+        # tensile contact nodes are released near equilibrium only, where reactions mean
+        # something, unless semi-smooth (releasing on early iterates makes the set flip-flop)
+        r_new = _free_residual(ev, R, rot, free) / ref
+        act_old = act
+        act, changed = _update_active(
+            planes, cand, gap_tol, s.X + u, load, act, _linearized(ev)["r"], ref,
+            release=not cautious or r_new < 1e-3,
+        )
+        released, cycled = _track_released(act, act_old, released)
+        cautious = cautious or cycled
+        if _stagnates(residuals):
+            raise _StepFailed("Newton stagnates", residuals)
+        if changed:
+            energies[-1] = max(energies[-1], 1.0)  # force another iteration
+    raise _StepFailed(f"no convergence in {opts.max_iter} iterations", residuals)
+
+
+def _step_entry(state, dload, iterations, residuals, energies, time_s, factorizations, planes):
+    """History entry of a converged step (forces in N, compressive > 0; offsets in mm)."""
+    return dict(
+        load=state.load,
+        dload=dload,
+        iterations=iterations,
+        residuals=residuals,
+        energies=energies,
+        active=[int(a.sum()) for a in state.active],
+        time_s=time_s,
+        factorizations=factorizations,
+        status="converged",
+        plane_forces=[
+            float((state.ev["r"][a] @ np.asarray(p.normal)).sum()) / MN_PER_N
+            for p, a in zip(planes, state.active, strict=True)
+        ],
+        plane_offsets=[float(state.load * np.dot(p.travel, p.normal)) for p in planes],
+    )
+
+
+def _drive(step, start, opts, planes=(), factorizations=lambda: 0, progress=None, stop=None):
+    """Adaptive load stepping from ``start.load`` to 1, cutting failed steps.
+
+    A failed step is retried with its load step times ``opts.cut_factor``; an easy one
+    (≤ ``opts.easy_iterations``) grows the next by ``opts.grow_factor``, up to
+    ``opts.dload_limit``.
+
+    Parameters
+    ----------
+    step : callable(load, state, u_pred) -> (state, iterations, residuals, energies)
+        One load step's Newton iteration (:func:`_newton`); raises ``_StepFailed``.
+    start : _State
+    opts : NewtonOptions
+    planes : sequence of RigidPlane
+        For the plane forces and offsets of the history entries.
+    factorizations : callable() -> int
+        The linear solver's factorization count so far.
+    progress, stop : callable(dict) or None
+        As in :func:`solve`.
+
+    Returns
+    -------
+    state : _State
+        The last converged state.
+    history : list of dict
+    failure : str or None
+        Why the load could not be reached.
+    """
+    state, history = start, []
+    dload = 1.0 / opts.steps
+    attempts = 0
+    u_prev, dload_prev = None, 0.0
+    while state.load < 1.0 - 1e-12:
+        dload = min(dload, 1.0 - state.load)
+        attempts += 1
+        if attempts > opts.max_steps:
+            return state, history, f"gave up after {opts.max_steps} step attempts"
+        ts = time.perf_counter()
+        pred = None
+        if opts.predictor and u_prev is not None and dload_prev > 0:
+            pred = _extrapolate(state.u, u_prev, dload, dload_prev)
+        try:
+            new, its, res, ens = step(state.load + dload, state, pred)
+        except _StepFailed as e:
+            entry = dict(
+                load=state.load + dload,
+                dload=dload,
+                iterations=None,
+                status=f"cut: {e}",
+                residuals=list(e.residuals),
+                time_s=time.perf_counter() - ts,
+            )
+            history.append(entry)
+            if progress:
+                progress(entry)
+            dload *= opts.cut_factor
+            if dload < opts.min_dload:
+                return state, history, f"step size fell below min_dload={opts.min_dload} ({e})"
+            continue
+        u_prev, dload_prev = state.u, dload
+        state = new
+        entry = _step_entry(
+            state, dload, its, res, ens, time.perf_counter() - ts, factorizations(), planes
+        )
+        history.append(entry)
+        if progress:
+            progress(entry)
+        if stop is not None and stop(entry):
+            break
+        if its <= opts.easy_iterations:
+            dload = min(dload * opts.grow_factor, opts.dload_limit)
+    return state, history, None
+
+
+def _fail(message, system, cons, state, history, checkpoint, t0, lin):
+    """Save the last converged state and raise :class:`FEMError` naming the file."""
+    path = checkpoint
+    if path is None:
+        fd, path = tempfile.mkstemp(prefix="fem_state_", suffix=".npz")
+        os.close(fd)
+    res = _result(
+        system, cons, state.u, state.load, state.active, state.ev, history, False, str(path),
+        t0, lin,
+    )
+    save_state(path, res)
+    raise FEMError(
+        f"{message} at load {state.load:.4g}; last converged state saved to {path}",
+        result=res,
+        state_path=str(path),
+    )
+
+
+def _newton_options(options, settings):
+    """``options`` (NewtonOptions or None) with the keyword ``settings`` applied."""
+    names = [f.name for f in fields(NewtonOptions)]
+    unknown = sorted(set(settings) - set(names))
+    if unknown:
+        raise TypeError(
+            f"solve() got unexpected keyword arguments {unknown}; "
+            f"the Newton settings are {', '.join(names)}"
+        )
+    if options is None:
+        return NewtonOptions(**settings)
+    if not isinstance(options, NewtonOptions):
+        raise TypeError(f"options must be a fem.NewtonOptions, got {type(options).__name__}")
+    return replace(options, **settings)
+
+
+def solve(
+    problem: Problem,
+    *,
+    options: NewtonOptions | None = None,
+    linear: str = "auto",
+    progress: Callable[[dict], None] | None = None,
+    checkpoint: str | os.PathLike | None = None,
+    stop: Callable[[dict], bool] | None = None,
+    **settings,
+) -> Result:
+    """Solve ``problem`` by Newton–Raphson with line search and adaptive load steps.
+
+    Parameters
+    ----------
+    problem : Problem
+    options : NewtonOptions or None
+        Newton and load-stepping settings (default ``NewtonOptions()``).
+    **settings
+        Any :class:`NewtonOptions` field as a keyword (``steps``, ``max_steps``,
+        ``min_dload``, ``max_dload``, ``max_iter``, ``easy_iterations``, ``tol``,
+        ``energy_tol``, ``cut_factor``, ``grow_factor``, ``line_search``, ``predictor``,
+        ``mixed``); given with ``options``, they override its values.
+    linear : {"auto", "direct", "pardiso", "scipy", "cg"}
+        Linear solver (see :func:`fem.linear.make_linear_solver`).
     progress : callable(dict) or None
         Called with each step's history entry.  A converged step's entry holds
         ``plane_forces`` ((p,) N, compressive > 0: the normal contact force on each plane)
@@ -595,291 +1252,34 @@ def solve(
     ------
     FEMError
         When the load cannot be reached; ``err.result`` holds the last converged state
-        (``converged=False``), ``err.state_path`` its file.
+        (``converged=False``), ``err.state_path`` its file.  Also for invalid settings.
+    TypeError
+        For an unknown keyword.
     """
+    opts = _newton_options(options, settings)
     t0 = time.perf_counter()
     s = _System(problem)
     cons = _Constraints(s)
-    pat = s.pattern
-    lin = make_linear_solver(linear, pat, pat.size)
-    max_dload = 2.0 / steps if max_dload is None else max_dload
-    P = len(problem.planes)
+    lin = make_linear_solver(linear, s.pattern, s.pattern.size)
     n = s.n
+    semismooth = opts.mixed and s.nodal  # the mixed Newton needs the nodal volumes
     u = np.zeros((n, 3))
-    load = 0.0
-    active = [np.zeros(n, bool) for _ in range(P)]
-    history: list[dict] = []
-    dload = 1.0 / steps
-    attempts = 0
-    u_prev, dload_prev = None, 0.0
-    Jb = np.ones(n) if (mixed and s.nodal) else None
-    mixed_ok = Jb is not None
-    ev_conv = s.evaluate(u, 0.0, tangent=False)
-    gap_tol = 1e-6 * s.h  # (n,) mm: penetration allowed at inactive nodes
-
-    def update_active(u_, load_, act, r_, ref, touch=False, release=True):
-        """Add penetrating (or, with ``touch``, touching) candidates, release tensile contact
-        nodes; return the new sets and whether they changed."""
-        changed = False
-        x = s.X + u_
-        new = []
-        for p, a in zip(problem.planes, act, strict=True):
-            a = a.copy()
-            c = cons.candidates
-            g = p.gap(x[c], load_)
-            add = c[(g < (gap_tol[c] if touch else -gap_tol[c])) & ~a[c]]
-            if r_ is not None and release:
-                ids = np.flatnonzero(a)
-                lam = r_[ids] @ np.asarray(p.normal)
-                rel = ids[lam < -1e-10 * ref]
-            else:
-                rel = np.zeros(0, np.int64)
-            if len(add) or len(rel):
-                changed = True
-            a[add] = True
-            a[rel] = False
-            new.append(a)
-        return new, changed
-
-    def mev(e):
-        """The residual Newton linearizes: the mixed one when the pressure is independent."""
-        return {**e, "r": e["rm"]} if "rm" in e else e
-
-    def step(load_new, u0, act0, u_pred=None, Jb0=None):
-        u_ = u0.copy() if u_pred is None else u_pred.copy()
-        Jb = None if Jb0 is None else Jb0.copy()
-        act = [a.copy() for a in act0]
-        act, changed0 = update_active(u_, load_new, act, None, 1.0, touch=True)
-        # semi-smooth active set: tensile contact nodes are released after every iteration
-        # (the mixed Newton's reactions are meaningful early), until a released node comes
-        # back; from then on only near equilibrium, which stops the set from cycling
-        cautious = not mixed_ok
-        released = [np.zeros(n, bool) for _ in act]
-        residuals, energies = [], []
-        e0 = None
-        ev = s.evaluate(u_, load_new, tangent=True, Jbar=Jb)
-        if not ev["valid"] and u_pred is not None:  # extrapolation went too far: shorten it
-            for w in (0.5, 0.0):
-                u_ = u0 + w * (u_pred - u0)
-                ev = s.evaluate(u_, load_new, tangent=True, Jbar=Jb)
-                if ev["valid"]:
-                    break
-            act = [a.copy() for a in act0]
-            act, changed0 = update_active(u_, load_new, act, None, 1.0, touch=True)
-        if not ev["valid"]:
-            raise _StepFailed("inverted element at the start of the step")
-        for it in range(max_iter):
-            R, rot, c, tgt = cons.build(act, load_new, u_)
-            loc = _rotate(mev(ev), R, rot, pat)
-            uloc = np.einsum("nij,nj->ni", R, u_) if rot.any() else u_
-            delta = np.where(c, tgt - uloc, 0.0)
-            free = ~c
-            rfree = np.where(free, loc["r"], 0.0)
-            ref = max(
-                np.linalg.norm(ev["fint"]), np.linalg.norm(load_new * s.fext), 1e-12 * s.force_scale
-            )
-            fr = fr_newton = np.linalg.norm(rfree) / ref
-            if Jb is not None:  # the displacement formulation's residual must converge too
-                rp = np.einsum("nij,nj->ni", R, ev["r"]) if rot.any() else ev["r"]
-                frp = np.linalg.norm(np.where(free, rp, 0.0)) / ref
-                fr = max(fr, frp)
-            residuals.append(float(fr))
-            if not np.isfinite(fr) or fr > 1e8:
-                raise _StepFailed(f"residual diverged ({fr:.3g})")
-            cons_max = np.abs(delta).max() if delta.size else 0.0
-            e_ok = not energies or energies[-1] <= energy_tol
-            if fr <= tol and cons_max <= 1e-10 * s.L and e_ok and (it > 0 or changed0 is False):
-                return u_, act, ev, it, residuals, energies, Jb
-            if "Kb" not in ev:
-                ev = s.evaluate(u_, load_new, tangent=True, Jbar=Jb)
-                loc = _rotate(mev(ev), R, rot, pat)
-            data = pat.csr_data(loc["Kb"], loc.get("Bb"), ev.get("Dinv"))
-            cu = np.zeros(pat.size, bool)
-            cu[: 3 * n] = c.ravel()
-            dvec = np.zeros(pat.size)
-            dvec[: 3 * n] = delta.ravel()
-            rhs = np.zeros(pat.size)
-            rhs[: 3 * n] = -loc["r"].ravel()
-            if Jb is not None:
-                rhs[3 * n :] = -ev["rc"]
-            if cons_max > 0:
-                rhs -= pat.sym_matvec(data, dvec)
-            scale = float(np.mean(np.abs(data[pat.diag[: 3 * n]])))
-            rhs[cu] = scale * dvec[cu]
-            datac = pat.constrain(data, cu, scale)
-            try:
-                # inexact Newton: a solver that can (PARDISO reusing a factorization)
-                # stops at a forcing term proportional to the residual, which keeps the
-                # convergence quadratic (Eisenstat & Walker 1996, choice η ~ ‖r‖)
-                rtol = float(np.clip(1e-2 * fr_newton, 1e-12, 1e-4))
-                xsol = lin.solve(datac, rhs, {"x": s.X + u_, "R": R, "cons": cu, "rtol": rtol})
-            except (np.linalg.LinAlgError, RuntimeError) as e:
-                raise _StepFailed(f"linear solve failed: {e}") from e
-            if not np.isfinite(xsol).all():
-                raise _StepFailed("linear solve returned NaN")
-            dloc = xsol[: 3 * n].reshape(n, 3)
-            du = np.einsum("nji,nj->ni", R, dloc) if rot.any() else dloc
-            s0 = float(np.sum(np.where(free, dloc * loc["r"], 0.0)))
-            dJb = None
-            if Jb is not None:
-                # pressure increment from the second block row B Δu − D⁻¹ Δp = −r_c (solver
-                # independent: CG back-ends return Δu only); Δ J̄ = D⁻¹ Δp / V_a
-                z = np.zeros(pat.size)
-                z[: 3 * n] = xsol[: 3 * n]
-                Dinv = ev["Dinv"]
-                dp = (pat.sym_matvec(datac, z)[3 * n :] - rhs[3 * n :]) / Dinv
-                dJb = Dinv * dp / s.Va
-                s0 += float(dp @ ev["rc"])
-            en = abs(s0)
-            # reference: the largest so far in the step, at least the work of a residual at
-            # tolerance over the body size (so a step that starts converged stays converged)
-            floor = tol * ref * s.L
-            e0 = max(en, floor) if e0 is None else max(e0, en)
-            energies.append(en / e0)
-            # step length: limit how deep a free node may enter a plane in one iteration
-            # (0.2 of its edge length), so that nodes join the contact set with small
-            # corrections instead of being pushed back through their neighbours
-            eta, tries = 1.0, 0
-            xc = s.X[cons.candidates] + u_[cons.candidates]
-            for p, a in zip(problem.planes, act, strict=True):
-                free_c = ~a[cons.candidates]
-                g0 = p.gap(xc, load_new)
-                dg = du[cons.candidates] @ np.asarray(p.normal)
-                lim = -0.2 * s.h[cons.candidates]
-                hit = free_c & (g0 + dg < lim) & (dg < 0) & (g0 > lim)
-                if hit.any():
-                    eta = min(eta, float(np.min((lim[hit] - g0[hit]) / dg[hit])))
-            eta = max(eta, 0.05)
-
-            def jb(t, Jb=Jb, dJb=dJb):
-                return None if Jb is None else Jb + t * dJb
-
-            while True:
-                ut = u_ + eta * du
-                evt = s.evaluate(ut, load_new, tangent=False, Jbar=jb(eta))
-                if evt["valid"]:
-                    break
-                eta *= 0.5
-                tries += 1
-                if tries > 8:
-                    raise _StepFailed("an element inverts along the Newton direction")
-            # (skipped while a constraint increment is applied: the free-dof slope alone does
-            # not measure that step)
-            if line_search and cons_max <= 1e-10 * s.L:
-                # safeguard only: nearly incompressible Newton steps often raise the potential
-                # at first (second-order volume error times κ) yet converge quadratically, so a
-                # full step is kept unless the residual blows up; then halve it.
-                def rnorm(e, R=R, rot=rot, free=free):
-                    e = mev(e)
-                    rr = np.einsum("nij,nj->ni", R, e["r"]) if rot.any() else e["r"]
-                    return np.linalg.norm(np.where(free, rr, 0.0))
-
-                r_now = np.linalg.norm(rfree)
-                for _ in range(4):
-                    if rnorm(evt) <= 1e3 * r_now:
-                        break
-                    evn = s.evaluate(
-                        u_ + 0.5 * eta * du, load_new, tangent=False, Jbar=jb(0.5 * eta)
-                    )
-                    if not evn["valid"]:
-                        break
-                    eta, evt = 0.5 * eta, evn
-            u_ = u_ + eta * du
-            Jb = jb(eta)
-            ev = evt
-            # release tensile contact nodes only near equilibrium, where reactions mean
-            # something (releasing on early iterates makes the set flip-flop)
-            r_new = np.linalg.norm(np.where(free, _rotate(mev(ev), R, rot, pat)["r"], 0.0)) / ref
-            act_old = act
-            act, changed = update_active(
-                u_, load_new, act, mev(ev)["r"], ref, release=not cautious or r_new < 1e-3
-            )
-            for a, b, rl in zip(act, act_old, released, strict=True):
-                if (a & ~b & rl).any():
-                    cautious = True  # a released node came back: the set cycles
-                rl |= b & ~a
-            if it >= 8 and min(residuals[-4:]) > 0.5 * max(residuals[-8:-4]):
-                err = _StepFailed("Newton stagnates")
-                err.residuals = residuals
-                raise err
-            if changed:
-                energies[-1] = max(energies[-1], 1.0)  # force another iteration
-        err = _StepFailed(f"no convergence in {max_iter} iterations")
-        err.residuals = residuals
-        raise err
-
-    def fail(msg):
-        path = checkpoint
-        if path is None:
-            fd, path = tempfile.mkstemp(prefix="fem_state_", suffix=".npz")
-            os.close(fd)
-        res = _result(s, cons, u, load, active, ev_conv, history, False, str(path), t0, lin)
-        from .io import save_state
-
-        save_state(path, res)
+    start = _State(
+        load=0.0,
+        u=u,
+        active=[np.zeros(n, bool) for _ in problem.planes],
+        ev=s.evaluate(u, 0.0, tangent=False),
+        Jb=np.ones(n) if semismooth else None,
+    )
+    step = partial(_newton, s, cons, lin, opts=opts, semismooth=semismooth)
+    try:
+        state, history, failure = _drive(
+            step, start, opts, problem.planes, lambda: lin.factorizations, progress, stop
+        )
+        if failure is not None:
+            _fail(failure, s, cons, state, history, checkpoint, t0, lin)
+        return _result(
+            s, cons, state.u, state.load, state.active, state.ev, history, True, None, t0, lin
+        )
+    finally:
         lin.close()
-        raise FEMError(
-            f"{msg} at load {load:.4g}; last converged state saved to {path}",
-            result=res,
-            state_path=str(path),
-        )
-
-    while load < 1.0 - 1e-12:
-        dload = min(dload, 1.0 - load)
-        attempts += 1
-        if attempts > max_steps:
-            fail(f"gave up after {max_steps} step attempts")
-        ts = time.perf_counter()
-        try:
-            # predictor: extrapolate the last converged increment to the new load
-            pred = None
-            if predictor and u_prev is not None and dload_prev > 0:
-                pred = u + (dload / dload_prev) * (u - u_prev)
-            # (the independent nodal volumes start from the last converged ones: the
-            # extrapolated displacement's second-order volume error then costs no pressure)
-            u_new, act_new, ev_new, its, res, ens, Jb_new = step(load + dload, u, active, pred, Jb)
-        except _StepFailed as e:
-            entry = dict(
-                load=load + dload,
-                dload=dload,
-                iterations=None,
-                status=f"cut: {e}",
-                residuals=list(e.residuals),
-                time_s=time.perf_counter() - ts,
-            )
-            history.append(entry)
-            if progress:
-                progress(entry)
-            dload *= 0.5
-            if dload < min_dload:
-                fail(f"step size fell below min_dload={min_dload} ({e})")
-            continue
-        u_prev, dload_prev = u, dload
-        u, active, ev_conv, Jb = u_new, act_new, ev_new, Jb_new
-        load = load + dload
-        entry = dict(
-            load=load,
-            dload=dload,
-            iterations=its,
-            residuals=res,
-            energies=ens,
-            active=[int(a.sum()) for a in active],
-            time_s=time.perf_counter() - ts,
-            factorizations=lin.factorizations,
-            status="converged",
-            plane_forces=[
-                float((ev_conv["r"][a] @ np.asarray(p.normal)).sum()) / MN_PER_N
-                for p, a in zip(problem.planes, active, strict=True)
-            ],
-            plane_offsets=[float(load * np.dot(p.travel, p.normal)) for p in problem.planes],
-        )
-        history.append(entry)
-        if progress:
-            progress(entry)
-        if stop is not None and stop(entry):
-            break
-        if its <= easy_iterations:
-            dload = min(dload * 1.5, max_dload)
-    res = _result(s, cons, u, load, active, ev_conv, history, True, None, t0, lin)
-    lin.close()
-    return res

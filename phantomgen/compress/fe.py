@@ -41,6 +41,12 @@ from phantomgen.compress.tissue_mechanics import (
     material_ids,
     mixed_moduli,
 )
+from phantomgen.core.mesh import (
+    boundary_faces,
+    deformation_gradients,
+    displacement_gradients,
+    signed_tet_volumes,
+)
 from phantomgen.core.phantom import CompressionState, Surface, SurfacePhantom
 from phantomgen.core.version import __version__
 
@@ -340,11 +346,7 @@ def _curve(history, height) -> dict:
 
 def principal_stretches(nodes: np.ndarray, tets: np.ndarray, u: np.ndarray) -> np.ndarray:
     """(m, 3) principal stretches (ascending) of every tet's deformation gradient."""
-    X = nodes[tets]
-    x = X + u[tets]
-    dm = (X[:, 1:] - X[:, :1]).transpose(0, 2, 1)
-    ds = (x[:, 1:] - x[:, :1]).transpose(0, 2, 1)
-    F = ds @ np.linalg.inv(dm)
+    F = deformation_gradients(nodes, tets, u)
     return np.sqrt(np.clip(np.linalg.eigvalsh(np.einsum("mki,mkj->mij", F, F)), 0, None))
 
 
@@ -419,25 +421,14 @@ def squeeze_to_plates(pts, planes_final, thickness_mm: float, band_mm: float = 3
     return pts, info
 
 
-def boundary_faces(tets: np.ndarray) -> np.ndarray:
-    """(f, 3) int64: the faces of a tet mesh that belong to one tet only."""
-    t = np.asarray(tets, np.int64)
-    f = np.concatenate([t[:, [1, 2, 3]], t[:, [0, 3, 2]], t[:, [0, 1, 3]], t[:, [0, 2, 1]]])
-    _, idx, cnt = np.unique(np.sort(f, axis=1), axis=0, return_index=True, return_counts=True)
-    return f[np.sort(idx[cnt == 1])]
-
-
 def nodal_gradients(nodes: np.ndarray, tets: np.ndarray, u: np.ndarray) -> np.ndarray:
     """(n, 3, 3) displacement gradient ∂u_i/∂X_j per node: the volume-weighted mean of its tets'.
 
     Continuous across tets where the piecewise-constant tet gradient jumps, and exact for an
     affine field (every tet has the same gradient).
     """
-    X = nodes[tets]
-    dm = (X[:, 1:] - X[:, :1]).transpose(0, 2, 1)
-    du = (u[tets][:, 1:] - u[tets][:, :1]).transpose(0, 2, 1)
-    grad = du @ np.linalg.inv(dm)
-    vol = np.abs(np.linalg.det(dm)) / 6.0
+    grad = displacement_gradients(nodes, tets, u)
+    vol = np.abs(signed_tet_volumes(nodes, tets))
     acc = np.zeros((len(nodes), 9))
     wsum = np.zeros(len(nodes))
     for k in range(4):  # the four corners of every tet at once

@@ -43,6 +43,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from phantomgen.core.errors import PhantomgenError
+from phantomgen.core.mesh import signed_tet_volumes, vertex_normals
 from phantomgen.core.meshcheck import surface_problems
 from phantomgen.core.phantom import mesh_volume
 
@@ -170,13 +171,6 @@ def _tet_arrays(nodes, tets) -> tuple[np.ndarray, np.ndarray]:
     if t.min() < 0 or t.max() >= len(x):
         raise TetMeshError(f"tets reference node ids outside 0..{len(x) - 1}; renumber them")
     return x, t.astype(np.int64)
-
-
-def signed_tet_volumes(nodes: np.ndarray, tets: np.ndarray) -> np.ndarray:
-    """(m,) float64 signed volume per tet, mm³ (positive for right-handed corner order)."""
-    x = np.asarray(nodes, dtype=np.float64)[np.asarray(tets)]
-    d = x[:, 1:] - x[:, :1]
-    return np.einsum("ij,ij->i", d[:, 0], np.cross(d[:, 1], d[:, 2])) / 6.0
 
 
 def dihedral_angles(nodes: np.ndarray, tets: np.ndarray) -> np.ndarray:
@@ -432,14 +426,6 @@ def _drop_flat_valence3(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.nd
     return v, f, removed
 
 
-def _vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
-    """(n, 3) unit area-weighted vertex normals (zero for unused vertices)."""
-    t = v[f]
-    fn = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
-    vn = np.stack([np.bincount(f.ravel(), np.repeat(fn[:, k], 3), len(v)) for k in range(3)], 1)
-    return vn / np.maximum(np.linalg.norm(vn, axis=1), np.finfo(float).tiny)[:, None]
-
-
 def _restore_volume(v, f, volume: float, fixed_x: np.ndarray | None) -> tuple[np.ndarray, float]:
     """Offset every vertex along its normal by one δ so that the enclosed volume is ``volume``.
 
@@ -447,7 +433,7 @@ def _restore_volume(v, f, volume: float, fixed_x: np.ndarray | None) -> tuple[np
     ``ΔV / area`` and is refined by secant steps (the volume is nearly linear in δ).
     Returns the new vertices and δ, mm.
     """
-    normals = _vertex_normals(v, f)
+    normals = vertex_normals(v, f)
     if fixed_x is not None:
         normals[fixed_x, 0] = 0.0
 

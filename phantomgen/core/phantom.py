@@ -16,6 +16,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from phantomgen.core.errors import PhantomgenError
+from phantomgen.core.mesh import mesh_volume
 
 FORMAT_NAME = "phantomgen-phantom"
 FORMAT_VERSION = 1
@@ -106,18 +107,6 @@ class Surface:
     def volume_mm3(self) -> float:
         """Enclosed volume in mm³ (divergence theorem; positive when outward)."""
         return mesh_volume(self.vertices, self.faces)
-
-
-def mesh_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
-    """Signed volume enclosed by a closed triangle mesh, mm³.
-
-    Positive for outward-oriented faces; garbage if the mesh is not closed.
-    Computed relative to the centroid to limit cancellation.
-    """
-    v = np.asarray(vertices, dtype=np.float64)
-    v = v - v.mean(axis=0)
-    a, b, c = (v[faces[:, k]] for k in range(3))
-    return float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0)
 
 
 @dataclass(frozen=True)

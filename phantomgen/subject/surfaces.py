@@ -44,6 +44,7 @@ import numpy as np
 from scipy import ndimage
 
 from phantomgen.core.errors import PhantomgenError
+from phantomgen.core.mesh import face_signed_volumes, vertex_normals
 from phantomgen.core.meshcheck import (
     nesting_problems,
     points_inside,
@@ -299,16 +300,6 @@ def _crossing_faces(v, f, vp, fp) -> np.ndarray:
     return np.asarray(surfaces_intersect(v, f, vp, fp), dtype=np.int64).reshape(-1, 2)
 
 
-def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Area-weighted unit vertex normals, (n, 3) float64."""
-    tri = vertices[faces]
-    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    vn = np.zeros_like(vertices)
-    for k in range(3):
-        np.add.at(vn, faces[:, k], fn)
-    return vn / np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-30)
-
-
 def _face_components(n_vertices: int, faces: np.ndarray) -> np.ndarray:
     """(m,) connected-component label of each face (components share vertices)."""
     from scipy.sparse import coo_matrix
@@ -404,7 +395,7 @@ def push_inside(v, f, vp, fp, step_mm: float, max_iter: int = 16):
     dropped = 0.0
     comp = _face_components(n, f)
     ncomp = comp.max() + 1
-    vol = np.bincount(comp, weights=_signed_volumes(v, f), minlength=ncomp)
+    vol = np.bincount(comp, weights=face_signed_volumes(v, f), minlength=ncomp)
     # Components still crossing or folded, and components outside the parent altogether
     # (inside a component the parent itself had to drop).
     drop_comp = np.zeros(ncomp, bool)
@@ -427,13 +418,6 @@ def _first_face(comp: np.ndarray, labels: np.ndarray) -> np.ndarray:
     first = np.full(comp.max() + 1, -1, dtype=np.int64)
     first[comp[::-1]] = np.arange(len(comp))[::-1]
     return first[labels]
-
-
-def _signed_volumes(v, f) -> np.ndarray:
-    """(m,) signed tetrahedron volume of each face with the centroid, mm³."""
-    c = v - v.mean(axis=0)
-    a, b, d = (c[f[:, k]] for k in range(3))
-    return np.einsum("ij,ij->i", a, np.cross(b, d)) / 6.0
 
 
 def _check_all(surfaces: list[Surface], structure: bool = True) -> list[str]:
