@@ -6,11 +6,14 @@ Units inside the solver: mm, kPa, so forces come out in kPa·mm² = mN; every fo
 
 from __future__ import annotations
 
+import math
+import numbers
 import os
 import tempfile
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields, replace
+from functools import partial
 
 import numpy as np
 
@@ -18,11 +21,12 @@ from .assembly import Pattern
 from .contact import RigidPlane, tributary_areas
 from .element import deformation_gradient, element_kernels, pressure_kernels, reference_gradients
 from .errors import FEMError
+from .io import save_state
 from .linear import make_linear_solver
 from .material import NeoHookean, volumetric_part
 from .mesh import TetMesh
 
-__all__ = ["Problem", "Result", "solve"]
+__all__ = ["NewtonOptions", "Problem", "Result", "solve"]
 
 MN_PER_N = 1000.0  # internal force unit kPa·mm² = 1e-3 N
 
@@ -653,8 +657,9 @@ class _State:
     Jb: np.ndarray | None = None
 
 
-def _update_active(planes, candidates, gap_tol, x, load, active, r=None, ref=1.0, *,
-                   touch=False, release=True):
+def _update_active(
+    planes, candidates, gap_tol, x, load, active, r=None, ref=1.0, *, touch=False, release=True
+):
     """Contact sets after adding penetrating candidates and releasing tensile contact nodes.
 
     Parameters
@@ -929,8 +934,9 @@ def _contact_step_limit(planes, active, candidates, x, du, h, load, depth=0.2, e
     return max(eta, eta_min)
 
 
-def _accept_step(evaluate, rnorm, eta, r_now, search=True, max_halvings=8, growth=1e3,
-                 max_backtracks=4):
+def _accept_step(
+    evaluate, rnorm, eta, r_now, search=True, max_halvings=8, growth=1e3, max_backtracks=4
+):
     """Step length along the Newton direction and the evaluation there.
 
     The step is halved while an element inverts (more than ``max_halvings`` halvings: the
@@ -1069,7 +1075,14 @@ def _newton(system, cons, lin, load, start, u_pred, *, opts, semismooth):
         r_new = _free_residual(ev, R, rot, free) / ref
         act_old = act
         act, changed = _update_active(
-            planes, cand, gap_tol, s.X + u, load, act, _linearized(ev)["r"], ref,
+            planes,
+            cand,
+            gap_tol,
+            s.X + u,
+            load,
+            act,
+            _linearized(ev)["r"],
+            ref,
             release=not cautious or r_new < 1e-3,
         )
         released, cycled = _track_released(act, act_old, released)
@@ -1182,8 +1195,17 @@ def _fail(message, system, cons, state, history, checkpoint, t0, lin):
         fd, path = tempfile.mkstemp(prefix="fem_state_", suffix=".npz")
         os.close(fd)
     res = _result(
-        system, cons, state.u, state.load, state.active, state.ev, history, False, str(path),
-        t0, lin,
+        system,
+        cons,
+        state.u,
+        state.load,
+        state.active,
+        state.ev,
+        history,
+        False,
+        str(path),
+        t0,
+        lin,
     )
     save_state(path, res)
     raise FEMError(

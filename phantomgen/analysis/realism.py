@@ -582,6 +582,7 @@ def analyze(
     image: np.ndarray,
     pixel_mm: float,
     breast_mask: np.ndarray | None = None,
+    *,
     nipple_rc: tuple[float, float] | None = None,
     n_rois: int = 10,
     roi_size: int = 150,

@@ -964,26 +964,26 @@ def compress_fe(
     )
 
     record = _record(
-        phantom,
-        surfaces,
-        mesh,
-        res,
-        tet,
-        base,
-        mech,
-        options,
-        axis,
-        nipple,
-        transverse,
-        target_t,
-        height,
-        height_fine,
-        za,
-        chest,
-        carry_info,
-        squeeze,
-        repairs,
-        solves,
+        FEOutcome(
+            phantom=phantom,
+            surfaces=surfaces,
+            mesh=mesh,
+            result=res,
+            tet=tet,
+            tissue_fractions=base,
+            mechanics=mech,
+            options=options,
+            frame=(axis, nipple, transverse),
+            plate_separation_mm=target_t,
+            mesh_height_mm=height,
+            surface_height_mm=height_fine,
+            mesh_extent_mm=za,
+            chest_nodes=chest,
+            carry_info=carry_info,
+            squeeze=squeeze,
+            repairs=repairs,
+            solves=solves,
+        )
     )
     times["total_s"] = time.perf_counter() - t_all
     record["checks"] = checks
@@ -1065,28 +1065,66 @@ def _force_control(
     return res, t_guess, chest
 
 
-def _record(
-    phantom,
-    surfaces,
-    mesh,
-    res,
-    tet,
-    base,
-    mech,
-    options,
-    axis,
-    nipple,
-    transverse,
-    target_t,
-    height,
-    height_fine,
-    za,
-    chest,
-    carry_info,
-    squeeze,
-    repairs,
-    solves,
-) -> dict:
+@dataclass(frozen=True)
+class FEOutcome:
+    """Everything one FE compression produced, for its record (:func:`_record`).
+
+    Attributes
+    ----------
+    phantom : SurfacePhantom
+        The uncompressed input.
+    surfaces : tuple of Surface
+        The carried (compressed) surfaces.
+    mesh : fem.TetMesh
+    result : fem.Result
+    tet : TetResult
+        The tetrahedralization (mesher, quality, parameters).
+    tissue_fractions : (m, 4) float
+        Per-tet fractions of the base tissues.
+    mechanics : MechanicsTable
+    options : FEOptions
+    frame : tuple of three (3,) float
+        Paddle normal, nipple axis, transverse axis.
+    plate_separation_mm, mesh_height_mm, surface_height_mm : float
+        Final plate separation; uncompressed extent of the mesh and of the fine outer
+        surface along the paddle normal.
+    mesh_extent_mm : (float, float)
+        Lowest and highest node of the mesh along the normal, before compression.
+    chest_nodes : (k,) int
+        Nodes on the chest wall.
+    carry_info, squeeze, repairs : dict
+        Records of the carrying, the plate squeeze and the affine patches.
+    solves : list of dict
+        The FE solves run (one, or the force-control bracket and secant steps).
+    """
+
+    phantom: SurfacePhantom
+    surfaces: tuple
+    mesh: object
+    result: object
+    tet: object
+    tissue_fractions: np.ndarray
+    mechanics: object
+    options: FEOptions
+    frame: tuple
+    plate_separation_mm: float
+    mesh_height_mm: float
+    surface_height_mm: float
+    mesh_extent_mm: tuple
+    chest_nodes: np.ndarray
+    carry_info: dict
+    squeeze: dict
+    repairs: dict
+    solves: list
+
+
+def _record(o: FEOutcome) -> dict:
+    phantom, surfaces, mesh, res, tet = o.phantom, o.surfaces, o.mesh, o.result, o.tet
+    base, mech, options = o.tissue_fractions, o.mechanics, o.options
+    axis, nipple, transverse = o.frame
+    target_t, height, height_fine = o.plate_separation_mm, o.mesh_height_mm, o.surface_height_mm
+    za, chest, carry_info = o.mesh_extent_mm, o.chest_nodes, o.carry_info
+    squeeze, repairs, solves = o.squeeze, o.repairs, o.solves
     u = np.asarray(res.displacement)
     x = mesh.nodes + u
     vol0 = fem.mesh.signed_volumes(mesh.nodes, mesh.tets)

@@ -48,6 +48,7 @@ from phantomgen.xray.detector import (
     to_adu,
 )
 from phantomgen.xray.dosimetry import (
+    DGN_TABLE_PROVENANCE,
     breast_glandular_fraction_by_weight,
     load_dgn_table,
     spectral_dgn,
@@ -221,6 +222,8 @@ def glandular_dose(
     record = {
         "glandular_fraction_by_weight": g,
         "dgn_table": "phantomgen/xray/data/dgn_table.npz (own Monte Carlo, docs/dosimetry.md)",
+        # our own Monte Carlo, and how far it is from the published conversion factors
+        "dgn_table_provenance": DGN_TABLE_PROVENANCE,
         "dgn_mgy_per_mgy": None,
         "mean_glandular_dose_mgy": None,
         "note": "",

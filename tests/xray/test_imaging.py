@@ -241,3 +241,10 @@ def test_precomputed_path_lengths_give_the_same_images():
         np.testing.assert_array_equal(a.raw_adu, b.raw_adu)
     with pytest.raises(ImagingError, match="shape"):
         simulate(phantom, COARSE, "dm", settings, path_lengths_of=lambda k, v: np.zeros((1, 2, 2)))
+
+
+def test_dose_record_says_the_dgn_table_is_our_own_monte_carlo():
+    record = simulate(slab(40.0), COARSE, "dm", ExposureSettings(mas=10.0, noise=False))[1]
+    prov = record["dosimetry"]["dgn_table_provenance"]
+    assert "own Monte Carlo" in prov["origin"]
+    assert record["mean_glandular_dose_mgy"] > 0
