@@ -116,6 +116,13 @@ def cmd_compress(args) -> int:
         f"{r['mesh_volume_change']:.2e}, min J {r['min_J']:.3f}, {r['mesh']['n_tets']} tets, "
         f"{r['wall_time_s']:.0f} s); wrote {args.out}"
     )
+    c = r["checks"]
+    print(
+        f"checks: {c['thickness_before_squeeze_mm']:.2f} mm before the plate squeeze, "
+        f"{c['squeezed_vertices']} vertices squeezed by at most {c['max_push_mm']:.2f} mm, "
+        f"smoothing within {c['smoothing_max_mm']:.2f} mm, chest-wall drift "
+        f"{c['chest_wall_drift_mm']:.2f} mm (limits in compression.json)"
+    )
     return 0
 
 
@@ -239,20 +246,6 @@ def _run_subject(args):
     return (lambda: morph(request, progress=_progress_bar())), record
 
 
-def _fe_stage_reporter():
-    """Prints the FE stages and load steps on one line each (the FE run takes about a minute)."""
-
-    def report(stage: str, info: dict) -> None:
-        if stage == "solve":
-            load = info.get("load")
-            if load is not None:
-                print(f"  FE load step: {100 * float(load):5.1f} %", file=sys.stderr, flush=True)
-        else:
-            print(f"FE compression: {stage}", file=sys.stderr, flush=True)
-
-    return report
-
-
 def cmd_run(args) -> int:
     from phantomgen.pipeline.run import RunConfig, run
     from phantomgen.xray.systems import load_system
@@ -270,14 +263,19 @@ def cmd_run(args) -> int:
         image_seed=0 if args.seed is None else args.seed,
     )
     subject, record = _run_subject(args)
-    doc = run(
-        args.out,
-        subject=subject,
-        subject_record=record,
-        config=config,
-        progress=_progress_bar(),
-        fe_progress=_fe_stage_reporter(),
-    )
+    fe_report, fe_bar = _fe_progress() if config.compression == "fe" else (None, None)
+    try:
+        doc = run(
+            args.out,
+            subject=subject,
+            subject_record=record,
+            config=config,
+            progress=_progress_bar(),
+            fe_progress=fe_report,
+        )
+    finally:
+        if fe_bar is not None:
+            fe_bar.close()
     total = sum(doc["timings"].values())
     dm = doc["images"]["dm"]
     mgd = dm.get("mean_glandular_dose_mgy")

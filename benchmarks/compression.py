@@ -75,6 +75,7 @@ def _summary(r: dict) -> dict:
     out["n_tets"] = r["mesh"]["n_tets"]
     out["min_dihedral_deg"] = r["mesh"]["quality"]["min_dihedral_deg"]
     out["carry"] = r["carry"]
+    out["checks"] = r.get("checks")  # measured before the squeeze, with their limits
     return out
 
 
