@@ -67,6 +67,7 @@ def test_homogeneous_box_matches_closed_form(tmp_path):
     assert r["min_J"] == pytest.approx(0.5 * t * t, rel=1e-3)
 
 
+@pytest.mark.slow
 def test_cc_half_thickness_breast(breast, cc_half, tmp_path):
     h, res = cc_half
     r = res.record
@@ -97,6 +98,7 @@ def test_cc_half_thickness_breast(breast, cc_half, tmp_path):
     assert (tmp_path / "c" / "force_thickness.png").read_bytes()[:4] == b"\x89PNG"
 
 
+@pytest.mark.slow
 def test_fe_differs_from_simple_model_as_physics_says(breast, cc_half):
     """The FE breast flattens against the paddle (large contact area) and its chest wall stays
     on x = 0; the simple model's affine map touches the paddle at a point only."""
@@ -118,6 +120,7 @@ def test_fe_differs_from_simple_model_as_physics_says(breast, cc_half):
     assert np.percentile(dx, 50) < 0.01 and np.percentile(dx, 90) < 0.05 and dx.max() < 2.5
 
 
+@pytest.mark.slow
 def test_force_control_reaches_the_force(breast, cc_half):
     h, res = cc_half
     f_half = res.record["plate_force_N"]
@@ -128,6 +131,7 @@ def test_force_control_reaches_the_force(breast, cc_half):
     assert r["inverted_elements"] == 0
 
 
+@pytest.mark.slow
 def test_mlo_converges(breast):
     axis = np.array([0, np.sin(np.pi / 4), np.cos(np.pi / 4)])
     h = float(np.ptp(breast.outer.vertices @ axis))
@@ -139,6 +143,7 @@ def test_mlo_converges(breast):
     validate_phantom(res.phantom)
 
 
+@pytest.mark.slow
 def test_bad_inputs_are_named(breast, tmp_path):
     h = float(np.ptp(breast.outer.vertices[:, 2]))
     with pytest.raises(CompressionError, match="only .* mm thick"):
@@ -227,6 +232,7 @@ def test_untangle_removes_a_fold_with_a_local_affine_patch():
     assert rep["max_change_mm"] < 0.5
 
 
+@pytest.mark.slow
 def test_cli_compress_fe_and_compare(breast, tmp_path):
     from cli import main
     from phantomgen.core.folder import write_phantom
@@ -256,6 +262,7 @@ def test_cli_compress_fe_and_compare(breast, tmp_path):
     assert (cmp_out / "simple" / "compression.json").is_file()
 
 
+@pytest.mark.slow
 def test_checks_are_measured_before_the_squeeze_and_can_fail(cc_half):
     """The FE figures are not true by construction: measured, limited, and they can fail."""
     from phantomgen.compress.fe import FECheckError, _raise_failed_checks, carrying_checks

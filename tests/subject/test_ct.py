@@ -330,6 +330,7 @@ def test_deterministic_and_inputs_untouched(tmp_path):
         simulate_ct(LabelVolume(np.full((2, 2, 2), 9, np.uint8), SP), seed=0)
 
 
+@pytest.mark.slow
 def test_synthetic_subject_tissue_order():
     from phantomgen.subject.synth import SubjectParams, synthesize
 

@@ -72,6 +72,7 @@ def subject():
     return vol, surfs, info
 
 
+@pytest.mark.slow
 def test_subject_surfaces_valid_and_nested(subject):
     vol, surfs, info = subject
     assert [s.name for s in surfs] == [lev.name for lev in SEED_LEVELS]
@@ -112,6 +113,7 @@ def test_target_faces_coarsens(subject):
             assert nesting_problems(s, by[s.parent]) == []
 
 
+@pytest.mark.slow
 def test_synthesize_phantom_provenance_and_write(tmp_path):
     p = SubjectParams.draw(9, volume_ml=200.0)
     ph = synthesize_phantom(p, 2.0, seed=4)

@@ -108,6 +108,7 @@ def test_skin_thickness(small):
     assert not (face[core] == 1).any()
 
 
+@pytest.mark.slow
 def test_skin_thickness_fine():
     p = SubjectParams.draw(2, volume_ml=150.0)
     vol = synthesize(p, 0.5, seed=0)
@@ -165,6 +166,7 @@ def test_texture_not_a_blob(small):
     assert area / sphere_area > 4.0
 
 
+@pytest.mark.slow
 def test_power_spectrum_exponent():
     p = SubjectParams.draw(1, volume_ml=400.0, glandular_fraction=0.25)
     vol = synthesize(p, 1.0, seed=1)

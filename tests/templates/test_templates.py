@@ -98,6 +98,7 @@ def test_register_onto_a_stretched_copy_finds_the_true_correspondence():
 # --------------------------------------------------------------------------- shape space
 
 
+@pytest.mark.slow
 def test_shape_space_reproduces_each_template(library):
     space = library.shape_space
     assert space.n_modes == len(library.templates) - 1
@@ -242,6 +243,7 @@ def test_library_errors(library, tmp_path):
 # --------------------------------------------------------------------------- morph
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("volume", [250.0, 700.0, 1800.0])
 @pytest.mark.parametrize("gf", [0.05, 0.25, 0.55])
 def test_morph_grid_volume_density_jacobian(library, volume, gf):
@@ -254,6 +256,7 @@ def test_morph_grid_volume_density_jacobian(library, volume, gf):
         assert m["glandular_fraction"] == pytest.approx(gf, abs=5e-4)
 
 
+@pytest.mark.slow
 def test_morph_surfaces_valid_volume_and_deterministic(library, tmp_path):
     req = MorphRequest(600.0, 0.2, seed=5, voxel_mm=VOXEL, blend=2)
     ph = morph(req, library)
@@ -274,6 +277,7 @@ def test_morph_surfaces_valid_volume_and_deterministic(library, tmp_path):
     assert json.loads((a / "phantom.json").read_text())["provenance"]["request"]["seed"] == 5
 
 
+@pytest.mark.slow
 def test_morph_shapes_differ_in_outline(library):
     from scipy.spatial import cKDTree
 
