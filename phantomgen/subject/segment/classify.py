@@ -1,0 +1,200 @@
+"""Table 1, iterative histogram classification: the per-slice threshold and its application.
+
+:func:`threshold_signal` finds one threshold per slice (the seed's intermeans iteration, or
+ours from the adipose level), smoothed along the slices as the seed does;
+:func:`classify_slices` marks the voxels above it (FGT and skin).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy import ndimage
+
+from phantomgen.subject.segment.kernels import _last
+from phantomgen.subject.segment.params import _RULES, SegmentationError
+from phantomgen.subject.segment.scatter import _lower_sigma
+
+
+def _moving_average(x: np.ndarray, n: int) -> np.ndarray:
+    """``n``-point centred moving average of a (n_slices,) signal; ends repeat the edge value."""
+    return ndimage.uniform_filter1d(np.asarray(x, dtype=np.float64), size=max(1, n), mode="nearest")
+
+
+def threshold_signal(
+    values: np.ndarray,
+    region: np.ndarray,
+    *,
+    slice_axis: int = 2,
+    rule: str = "isodata",
+    k_sigma: float = 2.0,
+    moving_average: int = 7,
+    degree: int = 2,
+    keep_first: int = 60,
+    min_voxels: int = 50,
+    tol: float = 0.01,
+    max_iter: int = 200,
+    adipose_level: float | None = None,
+    adipose_sigma=None,
+    fraction: float = 0.125,
+    glandular_quantile: float = 0.995,
+) -> dict:
+    """Per-slice threshold of the iterative histogram classifier (the seed's Figure 6).
+
+    Seed (after Packard and Boone): per slice, the centre of the histogram is set
+    between its left and right edges, the means of the values left and right of
+    the centre become the new bounds, and the centre is recomputed until it no
+    longer changes -- the intermeans (isodata) iteration, ``rule="isodata"``,
+    computed for all slices at once.  ``rule="adipose_mode"`` (ours): the adipose
+    peak of the slice's histogram (the lowest local maximum, of at least 10 % of
+    the highest, of a 1-unit histogram smoothed over 3 units; capped at the
+    breast-wide adipose peak plus one sigma, because in dense slices adipose
+    forms no peak of its own) plus ``k_sigma`` times the spread of the values below it (the residual
+    noise), a threshold tied to the adipose level rather than to the balance of
+    tissue.  ``rule="adipose_fit"`` (ours, default of :class:`SegmentParams`): the
+    adipose level ``A`` found by :func:`adipose_cupping_fit` plus the larger of
+    ``k_sigma σ_s`` (``adipose_sigma``, the slice's residual noise below ``A``) and
+    ``fraction (G − A)``, with the glandular level ``G`` the ``glandular_quantile``
+    quantile of the region's values: a voxel is FGT when it is at least
+    ``fraction`` glandular (0.125: halfway to the seed's lowest class, FGT25) and
+    clear of the noise.  Any raw signal is then smoothed as the seed does: a
+    ``moving_average``-point moving average, a ``degree`` polynomial fitted to it,
+    and the first ``keep_first`` slices from the chest wall (index 0) keep the
+    moving average, the rest take the fit.
+
+    Parameters
+    ----------
+    values : (n0, n1, n2) float
+    region : (n0, n1, n2) bool
+        Voxels whose histogram is used (the breast mask less the skin mask).
+    slice_axis : int
+    rule : {"isodata", "adipose_mode", "adipose_fit"}
+    k_sigma : float
+    adipose_level : float
+        Required for ``"adipose_fit"``.
+    adipose_sigma : float or (n_slices,) array, optional
+        For ``"adipose_fit"``; default the spread of the values below
+        ``adipose_level`` in each slice.
+    fraction, glandular_quantile : float
+        For ``"adipose_fit"``.
+    moving_average, degree, keep_first : int
+        Slice counts already scaled to the data.
+    min_voxels : int
+        Slices with fewer region voxels, or under 2 % of the largest slice's, have no
+        raw value (interpolated from their neighbours, left out of the fit).
+
+    Returns
+    -------
+    dict
+        ``raw``, ``smoothed`` (moving average), ``fit``, ``applied``: (n_slices,)
+        float lists (NaN-free), ``valid``: (n_slices,) bool list, ``rule``.
+    """
+    v = _last(values, slice_axis)
+    m = _last(region, slice_axis)
+    ns = v.shape[2]
+    s = np.broadcast_to(np.arange(ns)[None, None, :], v.shape)[m]
+    x = v[m].astype(np.float64)
+    n = np.bincount(s, minlength=ns).astype(np.float64)
+    valid = n >= max(min_voxels, 0.02 * n.max())
+    if not valid.any():
+        raise SegmentationError(
+            "no slice has enough breast voxels for the histogram classifier "
+            f"(need {min_voxels}); the breast mask is empty or tiny"
+        )
+    if rule == "isodata":
+        lo, hi = _group_extremes(s, x, ns)
+        c = np.where(valid, 0.5 * (lo + hi), 0.0)
+        for _ in range(max_iter):  # the seed's iteration, all slices at once
+            below = x <= c[s]
+            nl = np.bincount(s[below], minlength=ns)
+            sl = np.bincount(s[below], weights=x[below], minlength=ns)
+            sr = np.bincount(s, weights=x, minlength=ns) - sl
+            nr = n - nl
+            with np.errstate(invalid="ignore", divide="ignore"):
+                ml = np.where(nl > 0, sl / np.maximum(nl, 1), c)
+                mr = np.where(nr > 0, sr / np.maximum(nr, 1), c)
+            c_new = np.where(valid, 0.5 * (ml + mr), 0.0)
+            done = np.max(np.abs(c_new - c)) < tol
+            c = c_new
+            if done:
+                break
+        raw = c
+    elif rule == "adipose_mode":
+        lo, hi = np.percentile(x[:: max(1, x.size // 2_000_000)], [0.05, 99.95])
+        nbin = int(np.ceil(hi - lo)) + 1
+        bi = np.clip(np.floor(x - lo).astype(np.int64), 0, nbin - 1)
+        hist = np.bincount(s * nbin + bi, minlength=ns * nbin).reshape(ns, nbin).astype(float)
+        hist = ndimage.gaussian_filter1d(hist, 3.0, axis=1, mode="constant")
+        # the lowest local maximum holding >= 10 % of the slice's highest: the adipose
+        # peak, also where FGT outnumbers adipose (dense breasts)
+        peak = (hist >= np.roll(hist, 1, axis=1)) & (hist > np.roll(hist, -1, axis=1))
+        peak &= hist >= 0.1 * hist.max(axis=1, keepdims=True)
+        peak[:, 0] = peak[:, 0] | ~peak.any(axis=1)
+        mode = lo + np.argmax(peak, axis=1) + 0.5
+        # the breast-wide adipose peak caps each slice's: in a dense slice the adipose
+        # voxels form no peak of their own (they sit on the FGT's lower flank)
+        hg = ndimage.gaussian_filter1d(hist.sum(axis=0), 3.0, mode="constant")
+        pg = (hg >= np.roll(hg, 1)) & (hg > np.roll(hg, -1)) & (hg >= 0.1 * hg.max())
+        mode_g = lo + (int(np.argmax(pg)) if pg.any() else int(np.argmax(hg))) + 0.5
+        below = x < mode_g
+        sig_g = math.sqrt(float(np.mean((x[below] - mode_g) ** 2))) if below.any() else 0.0
+        mode = np.minimum(mode, mode_g + sig_g)
+        dev = x - mode[s]
+        left = dev < 0
+        nl = np.bincount(s[left], minlength=ns)
+        ss = np.bincount(s[left], weights=dev[left] ** 2, minlength=ns)
+        sig = np.sqrt(ss / np.maximum(nl, 1))
+        raw = mode + k_sigma * sig
+    elif rule == "adipose_fit":
+        if adipose_level is None:
+            raise SegmentationError(
+                "rule 'adipose_fit' needs adipose_level (see adipose_cupping_fit)"
+            )
+        a_lev = float(adipose_level)
+        if adipose_sigma is None:
+            sig = _lower_sigma(x - a_lev, s, ns)
+        else:
+            sig = np.broadcast_to(np.asarray(adipose_sigma, dtype=np.float64), (ns,))
+        g_lev = float(np.quantile(x[:: max(1, x.size // 4_000_000)], glandular_quantile))
+        raw = a_lev + np.maximum(k_sigma * sig, fraction * max(g_lev - a_lev, 0.0))
+    else:
+        raise SegmentationError(f"rule must be one of {_RULES}, got {rule!r}")
+    idx = np.arange(ns)
+    raw_f = np.interp(idx, idx[valid], raw[valid])
+    ma = _moving_average(raw_f, moving_average)
+    nv = int(valid.sum())
+    deg = min(degree, max(nv - 1, 0))
+    fit = np.polyval(np.polyfit(idx[valid], ma[valid], deg), idx)
+    applied = fit.copy()
+    k = min(int(keep_first), ns)
+    applied[:k] = ma[:k]
+    out = {
+        "rule": rule,
+        "raw": [float(a) for a in raw_f],
+        "smoothed": [float(a) for a in ma],
+        "fit": [float(a) for a in fit],
+        "applied": [float(a) for a in applied],
+        "valid": [bool(a) for a in valid],
+    }
+    if rule == "adipose_fit":
+        out.update(adipose_level=a_lev, glandular_level=g_lev, sigma=[float(a) for a in sig])
+    return out
+
+
+def _group_extremes(s, x, ns):
+    """Per-slice minimum and maximum of ``x`` grouped by slice index ``s``; (ns,) each."""
+    lo = np.zeros(ns)
+    hi = np.zeros(ns)
+    present = np.unique(s)
+    lo[present] = ndimage.minimum(x, labels=s + 1, index=present + 1)
+    hi[present] = ndimage.maximum(x, labels=s + 1, index=present + 1)
+    return lo, hi
+
+
+def classify_slices(values, region, threshold, *, slice_axis: int = 2) -> np.ndarray:
+    """``region & (values > threshold[slice])``: the non-adipose voxels (FGT and skin), bool."""
+    v = _last(values, slice_axis)
+    m = _last(region, slice_axis)
+    t = np.asarray(threshold, dtype=np.float32)[None, None, :]
+    return np.moveaxis(m & (v > t), 2, slice_axis)

@@ -1,0 +1,121 @@
+"""Table 1, masking of the breast volume: pre-threshold, Otsu, fill, disk opening.
+
+The skin mask, the other half of the seed's masking row, is in
+:mod:`phantomgen.subject.segment.skin`.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy import ndimage
+
+from phantomgen.subject.segment.kernels import (
+    _fill_holes_inplane,
+    _inplane_edt,
+    _inplane_within,
+    _last,
+    _plane_axes,
+)
+from phantomgen.subject.segment.params import SEED_SPACING_MM, SegmentationError, scale_length
+
+
+def breast_mask(
+    values: np.ndarray,
+    *,
+    prethreshold: float = 8000.0,
+    opening_px: float = 20.0,
+    spacing_mm=SEED_SPACING_MM,
+    slice_axis: int = 2,
+) -> tuple[np.ndarray, float]:
+    """The breast volume mask: pre-threshold, Otsu, fill, disk opening, largest body.
+
+    Seed: values below 8000 are set to zero, the rest opened with a disk of
+    radius 20 and thresholded with ``graythresh`` (Otsu).  Our order: values
+    below ``prethreshold`` are background; Otsu's threshold of the remaining
+    values separates air from tissue (on the HU + 10000 scale of
+    :mod:`phantomgen.subject.ctsim` air is at 9000, so the pre-threshold removes only
+    values below air, e.g. a reconstruction's zero-filled corners); the binary
+    mask is filled per slice, opened per slice with the disk (radius
+    ``opening_px`` seed pixels, scaled), reduced to its largest 3D connected
+    component and filled again.  The opening removes slices thinner than the
+    disk (the nipple tip) and anything thin outside the breast.
+
+    Parameters
+    ----------
+    values : (n0, n1, n2) float
+    prethreshold : float
+    opening_px : float
+        Seed pixels; 0 skips the opening.
+    spacing_mm : (3,) float
+    slice_axis : int
+
+    Returns
+    -------
+    mask : (n0, n1, n2) bool
+    otsu_threshold : float
+
+    Raises
+    ------
+    ValueError
+        No value at or above ``prethreshold``, a constant volume, or no breast left.
+    """
+    v = np.asarray(values)
+    cand = v >= prethreshold
+    n_c = int(cand.sum())
+    if n_c == 0:
+        raise SegmentationError(
+            f"no voxel is at or above the breast pre-threshold {prethreshold:g} "
+            f"(values span {float(v.min()):g}..{float(v.max()):g}); pass a lower "
+            f"breast_prethreshold, or check the CT number scale (phantomgen expects HU + 10000)"
+        )
+    sample = v[cand]
+    sample = sample[:: max(1, sample.size // 4_000_000)]
+    if float(sample.max()) - float(sample.min()) <= 0:
+        raise SegmentationError(
+            f"the CT volume is constant above the pre-threshold (all {float(sample[0]):g}); "
+            f"there is no air/tissue contrast to find a breast in"
+        )
+    t = otsu_threshold(sample)
+    sp = tuple(float(s) for s in np.asarray(spacing_mm)[_plane_axes(slice_axis)])
+    m = _fill_holes_inplane(_last(cand & (v > t), slice_axis))
+    if opening_px > 0:
+        r_mm = scale_length(opening_px, sp) * math.sqrt(sp[0] * sp[1])
+        eroded = _inplane_edt(m, sp) > r_mm
+        m &= _inplane_within(eroded, r_mm, sp)
+        del eroded
+    lab, n = ndimage.label(m)
+    if n == 0:
+        raise SegmentationError(
+            f"no breast left after thresholding at {t:g} and opening with a disk of "
+            f"{opening_px:g} seed pixels; the breast is smaller than the opening disk, "
+            f"or the volume holds no breast: pass a smaller breast_opening_px"
+        )
+    if n > 1:
+        sizes = np.bincount(lab.reshape(-1))
+        sizes[0] = 0
+        m = lab == int(np.argmax(sizes))
+    m = _fill_holes_inplane(m)
+    return np.moveaxis(m, 2, slice_axis), t
+
+
+def otsu_threshold(x: np.ndarray, nbins: int = 1024) -> float:
+    """Otsu's threshold (MATLAB ``graythresh``) at the centre of the maximising plateau.
+
+    With two well separated peaks every threshold in the empty gap between them
+    maximises the between-class variance; ``skimage.filters.threshold_otsu``
+    returns the first (just above the lower peak), we return the middle of the
+    maximising range.
+    """
+    x = np.asarray(x, dtype=np.float64).ravel()
+    hist, edges = np.histogram(x, bins=nbins)
+    w = hist.astype(np.float64)
+    c = 0.5 * (edges[:-1] + edges[1:])
+    w0 = np.cumsum(w)[:-1]
+    w1 = w.sum() - w0
+    m0 = np.cumsum(w * c)[:-1] / np.maximum(w0, 1)
+    m1 = ((w * c).sum() - np.cumsum(w * c)[:-1]) / np.maximum(w1, 1)
+    between = w0 * w1 * (m0 - m1) ** 2
+    best = np.flatnonzero(between >= between.max() * (1 - 1e-9))
+    return float(0.5 * (edges[best[0] + 1] + edges[best[-1] + 1]))
