@@ -17,6 +17,9 @@ from phantomgen.subject.ctsim import CTSimParams, simulate_ct
 from phantomgen.subject.ctvolume import CTVolume, write_ct
 from phantomgen.subject.synth import SubjectParams, synthesize_phantom
 
+# the end-to-end segmentation of a simulated CT (about a minute): the slow tier
+pytestmark = pytest.mark.slow
+
 
 def _disk(n, r, c=None):
     c = (n / 2 - 0.5, n / 2 - 0.5) if c is None else c
