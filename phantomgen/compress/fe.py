@@ -105,7 +105,7 @@ class FEOptions:
     material_source : {"surfaces", "labels"}
         Tissue fractions per tet from the nested surfaces (winding numbers) or the label volume.
     mechanics : str or None
-        A mechanics TOML overriding ``phantomgen/data/mechanics.toml``.
+        A mechanics TOML overriding ``phantomgen/compress/data/mechanics.toml``.
     steps : int
         Initial load steps of the Newton solver (adaptive afterwards).
     max_steps : int
@@ -1079,7 +1079,7 @@ class FEOutcome:
     result : fem.Result
     tet : TetResult
         The tetrahedralization (mesher, quality, parameters).
-    tissue_fractions : (m, 4) float
+    tissue_fractions : (m, 3) float
         Per-tet fractions of the base tissues.
     mechanics : MechanicsTable
     options : FEOptions

@@ -165,7 +165,7 @@ def load_mechanics(path: str | Path | None = None) -> Mechanics:
     Parameters
     ----------
     path : str or Path, optional
-        A TOML file in the format of ``phantomgen/data/mechanics.toml``; its
+        A TOML file in the format of ``phantomgen/compress/data/mechanics.toml``; its
         ``[tissues.NAME]`` entries replace the shipped ones of the same name.
 
     Raises

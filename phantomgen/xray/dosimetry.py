@@ -50,7 +50,7 @@ Model
 
 Shipped table
 -------------
-``phantomgen/data/dgn_table.npz`` (built by ``tools/build_dgn_table.py``) holds DgN on an
+``phantomgen/xray/data/dgn_table.npz`` (built by ``tools/build_dgn_table.py``) holds DgN on an
 (energy, thickness, glandular fraction) grid with its statistical uncertainty and the
 parameters of the run; :func:`load_dgn_table` reads it and :func:`spectral_dgn` /
 :func:`mean_glandular_dose_mgy` interpolate it.
@@ -918,7 +918,7 @@ class DgnTable:
 
 
 def load_dgn_table(path: str | Path | None = None) -> DgnTable:
-    """Read a DgN table (default: the shipped ``phantomgen/data/dgn_table.npz``).
+    """Read a DgN table (default: the shipped ``phantomgen/xray/data/dgn_table.npz``).
 
     Raises ``FileNotFoundError`` (with the regeneration command) if it is missing.
     """

@@ -11,7 +11,7 @@ scattering, the convention of NIST XCOM "total attenuation with coherent
 scattering" and of mammography simulation, where a scatter-rejecting geometry
 is not assumed in μ).
 
-The table of materials is a TOML file shipped as ``phantomgen/data/materials.toml``
+The table of materials is a TOML file shipped as ``phantomgen/xray/data/materials.toml``
 (editable; see that file for the format).  :func:`load_materials` reads it,
 resolves mixtures by weight (1/ρ = Σ w_i/ρ_i) and aliases (``adipose`` ->
 ``adipose_hammerstein`` ...), and validates every entry.
@@ -315,7 +315,7 @@ def load_materials(
     Parameters
     ----------
     path : str or Path, optional
-        A user TOML in the format of ``phantomgen/data/materials.toml``.  Its
+        A user TOML in the format of ``phantomgen/xray/data/materials.toml``.  Its
         entries replace shipped entries of the same name wholesale and add new
         ones; its ``[aliases]`` replace shipped aliases.  Mixtures are resolved
         after merging, so overriding ``adipose_hammerstein`` also changes
@@ -341,7 +341,7 @@ def load_materials(
     if path is not None:
         paths.append(Path(path))
     if not paths:
-        raise ValueError("no table to read: give path or include_default=True")
+        raise MaterialTableError("no table to read: give path or include_default=True")
     for p in paths:
         if not p.is_file():
             raise MaterialTableError(f"{p}: material table not found")
@@ -362,11 +362,13 @@ def _as_material(m: Material | str, table: Mapping[str, Material] | None) -> Mat
 def _energies_ev(energies_kev) -> np.ndarray:
     e = np.asarray(energies_kev, dtype=np.float64)
     if e.ndim > 1:
-        raise ValueError(f"energies_kev must be a scalar or (k,) array, got shape {e.shape}")
+        raise MaterialTableError(
+            f"energies_kev must be a scalar or (k,) array, got shape {e.shape}"
+        )
     e = np.atleast_1d(e)
     lo, hi = ENERGY_RANGE_KEV
     if not np.all(np.isfinite(e)) or (e.size and (e.min() < lo or e.max() > hi)):
-        raise ValueError(
+        raise MaterialTableError(
             f"energies_kev must be finite and within {lo:g}-{hi:g} keV (Elam tables), "
             f"got {e.min():g} to {e.max():g} keV"
         )
@@ -470,7 +472,9 @@ def delta_mu_table(
     out = np.empty((len(pairs), e.size), dtype=np.float64)
     for i, pair in enumerate(pairs):
         if len(pair) != 2:
-            raise ValueError(f"surface {i}: expected (material, parent_material), got {pair!r}")
+            raise MaterialTableError(
+                f"surface {i}: expected (material, parent_material), got {pair!r}"
+            )
         out[i] = mu(pair[0]) - mu(pair[1])
     return out
 
@@ -504,9 +508,9 @@ def contract_path_lengths(
     dmu = np.asarray(delta_mu)
     L = np.asarray(path_lengths)
     if dmu.ndim != 2:
-        raise ValueError(f"delta_mu must be (s, k), got shape {dmu.shape}")
+        raise MaterialTableError(f"delta_mu must be (s, k), got shape {dmu.shape}")
     if L.ndim != 3 or L.shape[0] != dmu.shape[0]:
-        raise ValueError(
+        raise MaterialTableError(
             f"path_lengths must be (s, r, c) with s = {dmu.shape[0]}, got shape {L.shape}"
         )
     s, k = dmu.shape
@@ -515,7 +519,7 @@ def contract_path_lengths(
     if out is None:
         out = np.empty((k, r, c), dtype=work)
     elif out.shape != (k, r, c):
-        raise ValueError(f"out must have shape {(k, r, c)}, got {out.shape}")
+        raise MaterialTableError(f"out must have shape {(k, r, c)}, got {out.shape}")
     L2 = L.reshape(s, r * c)
     if L2.dtype != work:
         L2 = L2.astype(work)
@@ -561,7 +565,7 @@ def line_integrals(
             f"differ in {sorted(missing)}"
         )
     if not names:
-        raise ValueError("no surfaces")
+        raise MaterialTableError("no surfaces")
     dmu = delta_mu_table(materials_of_surface, energies_kev, table=table)
     L = np.stack([np.asarray(path_lengths[n]) for n in names])
     return contract_path_lengths(dmu, L, out=out)

@@ -20,7 +20,7 @@ GE Senographe Essential                   ±12.5° 9      660     40 mm above   
 ========================================  =====  =====  ======  ==============  ===========
 
 A user system is a TOML file with the same fields as :class:`ImagingSystem`
-(``[geometry]`` table for the sweep), see ``docs/systems.md``.
+(``[geometry]`` table for the sweep), see ``docs/xray.md`` and ``docs/imaging.md``.
 """
 
 from __future__ import annotations
