@@ -35,8 +35,14 @@ Problem(mesh, materials {id: NeoHookean}, fixed=ids, rollers=[(ids, normal)],
         prescribed=(ids, (k, 3) mm), planes=[...], gravity=(3,) m/s², forces=(ids, (k, 3) N),
         volumetric="nodal"|"element")
     Setup errors (e.g. a fixed node a plate would cross) are raised on construction.
-solve(problem, steps=10, tol=1e-8, linear="auto"|"direct"|"pardiso"|"scipy"|"cg",
-      progress=callback, checkpoint=path) -> Result
+NewtonOptions(steps=10, max_steps=200, min_dload=1e-4, max_dload=None, max_iter=25,
+              easy_iterations=5, tol=1e-8, energy_tol=1e-12, cut_factor=0.5, grow_factor=1.5,
+              line_search=True, predictor=True, mixed=True)
+    Frozen Newton and load-stepping settings (load steps in load-factor units, relative
+    tolerances); a bad value is a FEMError naming the option.
+solve(problem, options=NewtonOptions(...) or any of its fields as keywords (steps=10, tol=1e-8,
+      ...), linear="auto"|"direct"|"pardiso"|"scipy"|"cg", progress=callback,
+      checkpoint=path, stop=callback) -> Result
     Result: displacement (n, 3) mm, plane_forces (p, 3) N, contact_area_mm2 (p,),
     contact_pressure_kpa (p, n), contact_nodes (p, n), reactions (n, 3) N,
     boundary_forces {name: (3,) N}, J (m,), J_nodal (n,), pressure_kpa (m,),
@@ -54,11 +60,12 @@ from .errors import FEMError
 from .io import load_state, save_state, write_vtu
 from .material import NeoHookean
 from .mesh import TetMesh
-from .solver import Problem, Result, solve
+from .solver import NewtonOptions, Problem, Result, solve
 
 __all__ = [
     "FEMError",
     "NeoHookean",
+    "NewtonOptions",
     "Problem",
     "Result",
     "RigidPlane",

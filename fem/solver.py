@@ -531,6 +531,9 @@ def _is_real(v) -> bool:
     return isinstance(v, numbers.Real) and not isinstance(v, bool) and math.isfinite(v)
 
 
+_SWITCHES = ("line_search", "predictor", "mixed")  # the bool fields of NewtonOptions
+
+
 @dataclass(frozen=True)
 class NewtonOptions:
     """Settings of the Newton iteration and the adaptive load stepping of :func:`solve`.
@@ -554,10 +557,10 @@ class NewtonOptions:
         A step that converges in at most this many iterations grows the next by
         ``grow_factor`` (≥ 0).
     tol : float
-        Force tolerance: ‖r_free‖ ≤ tol · ‖f_int‖ (f_int includes the support reactions)
-        (> 0).
+        Force tolerance (> 0): ‖r_free‖ ≤ tol · ‖f_int‖, f_int including the support
+        reactions.
     energy_tol : float
-        Energy tolerance: |Δu·r| ≤ energy_tol · its largest value in the step (> 0).
+        Energy tolerance (> 0): |Δu·r| ≤ energy_tol · its largest value in the step.
     cut_factor : float
         A failed step is retried with its load step times this, in (0, 1).
     grow_factor : float
@@ -623,7 +626,9 @@ class NewtonOptions:
             ),
             ("grow_factor", _is_real(self.grow_factor) and self.grow_factor >= 1, "a number ≥ 1"),
         ]
-        checks += [(k, isinstance(getattr(self, k), bool), "True or False") for k in _SWITCHES]
+        checks += [
+            (k, isinstance(getattr(self, k), bool | np.bool_), "True or False") for k in _SWITCHES
+        ]
         for name, ok, need in checks:
             if not ok:
                 raise FEMError(f"NewtonOptions.{name} must be {need}, got {getattr(self, name)!r}")
@@ -632,9 +637,6 @@ class NewtonOptions:
     def dload_limit(self) -> float:
         """Largest load step: ``max_dload``, or 2/steps when it is None."""
         return 2.0 / self.steps if self.max_dload is None else self.max_dload
-
-
-_SWITCHES = ("line_search", "predictor", "mixed")
 
 
 class _StepFailed(Exception):
