@@ -60,6 +60,10 @@ CARRY_GRID_MM = 1.0
 # Largest gap (mm) between a carried flat triangle and the field's image of it: well under the
 # 0.04 mm between a nested surface and the parent it shares a boundary with.
 CARRY_TOL_MM = 0.01
+
+#: Band along the chest wall (mm) in which the continuation outside the mesh keeps u_x = 0
+#: (:func:`extend_displacement`): the fine surface's rim pokes up to ~3 mm past the mesh there.
+WALL_BAND_MM = 3.0
 # Clinical reference values printed beside the results (DESIGN.md "Reference numbers").
 CLINICAL = {
     "mean_force_N": 100.0,
@@ -437,7 +441,7 @@ def nodal_gradients(nodes: np.ndarray, tets: np.ndarray, u: np.ndarray) -> np.nd
     return (acc / np.maximum(wsum, np.finfo(float).tiny)[:, None]).reshape(-1, 3, 3)
 
 
-def extend_displacement(nodes, tets, u, points, location=None):
+def extend_displacement(nodes, tets, u, points, location=None, wall_band_mm: float = 0.0):
     """The FE displacement at points inside the mesh, continued smoothly outside it.
 
     Inside the undeformed mesh: barycentric interpolation of ``u`` in the containing tet (the
@@ -446,6 +450,15 @@ def extend_displacement(nodes, tets, u, points, location=None):
     interpolated on the boundary face.  Both p and G(p) vary continuously, so the extension
     does not tear where the nearest tet changes (the affine map of the nearest tet does), and
     an affine field is reproduced exactly inside and out.
+
+    With ``wall_band_mm`` > 0 the continuation keeps the chest-wall condition u_x = 0 on the
+    plane x = 0 (both chest-wall conditions of the FE model hold it): on the wall the
+    tangential derivatives ∂u_x/∂y and ∂u_x/∂z vanish, but the nodal-mean gradient of a wall
+    node averages tets that reach into the breast, and the fine surface's rim, which pokes a
+    few mm beyond the coarse mesh there, was carried off the wall by them (3–4 mm on the
+    default breast).  Those two derivatives are therefore faded out for closest points within
+    ``wall_band_mm`` of the wall, ``(x_p / band)`` clipped to [0, 1]; the field stays
+    continuous, and a field that already holds the condition is unchanged.
 
     Returns
     -------
@@ -464,6 +477,9 @@ def extend_displacement(nodes, tets, u, points, location=None):
         bary = trimesh.triangles.points_to_barycentric(nodes[faces[tri]], closest)
         grad = nodal_gradients(nodes, tets, u)
         g = np.einsum("pk,pkij->pij", bary, grad[faces[tri]])
+        if wall_band_mm > 0:
+            keep = np.clip(closest[:, 0] / wall_band_mm, 0.0, 1.0)
+            g[:, 0, 1:] *= keep[:, None]
         disp[out] = np.einsum("pk,pkd->pd", bary, u[faces[tri]]) + np.einsum(
             "pij,pj->pi", g, points[out] - closest
         )
@@ -529,7 +545,9 @@ def triangle_samples(vertices: np.ndarray, faces: np.ndarray, spacing_mm: float)
     return np.concatenate(out)
 
 
-def smooth_displacement(nodes, tets, u, points, grid_mm: float = CARRY_GRID_MM, cover=None):
+def smooth_displacement(
+    nodes, tets, u, points, grid_mm: float = CARRY_GRID_MM, cover=None, wall_band_mm: float = 0.0
+):
     """The FE displacement as a C² field around the given points.
 
     The FE field is piecewise linear: its gradient jumps across every tet face.  A fine
@@ -555,6 +573,8 @@ def smooth_displacement(nodes, tets, u, points, grid_mm: float = CARRY_GRID_MM, 
     cover : (q, 3) float mm, optional
         More points where the field must hold (e.g. :func:`triangle_samples` of the surfaces,
         so that it holds on every triangle, not only at the vertices).
+    wall_band_mm : float
+        Keep the chest-wall condition in the continuation (:func:`extend_displacement`).
 
     Returns
     -------
@@ -578,11 +598,13 @@ def smooth_displacement(nodes, tets, u, points, grid_mm: float = CARRY_GRID_MM, 
     filled[cell[:, 0], cell[:, 1], cell[:, 2]] = True
     filled = ndimage.binary_dilation(filled, np.ones((3, 3, 3), bool), iterations=3)
     knots = np.argwhere(filled)
-    samples, _ = extend_displacement(nodes, tets, u, lo + knots * grid_mm)
+    samples, _ = extend_displacement(
+        nodes, tets, u, lo + knots * grid_mm, wall_band_mm=wall_band_mm
+    )
     coef = np.zeros(shape + (3,))
     coef[tuple(knots.T)] = samples
     field = SmoothDisplacement(lo, float(grid_mm), coef, filled)
-    fe_disp, loc = extend_displacement(nodes, tets, u, points)
+    fe_disp, loc = extend_displacement(nodes, tets, u, points, wall_band_mm=wall_band_mm)
     dev = np.linalg.norm(field(points) - fe_disp, axis=1) if len(points) else np.zeros(1)
     info = {
         "points": int(len(points)),
@@ -720,10 +742,10 @@ def untangle(
 def carrying_checks(
     references: list[np.ndarray],
     carried: list[np.ndarray],
+    squeezed: list[np.ndarray],
     final: list[np.ndarray],
     axis: np.ndarray,
     target_mm: float,
-    squeeze: dict,
     carry_info: dict,
     options: FEOptions,
 ) -> dict:
@@ -741,14 +763,16 @@ def carrying_checks(
         Reference (uncompressed, refined) vertices per surface, mm.
     carried : list of (n_i, 3) float
         The same vertices carried by the smoothed field, before the squeeze, mm.
+    squeezed : list of (n_i, 3) float
+        After the squeeze, mm.
     final : list of (n_i, 3) float
         The vertices written out (squeezed and patched), mm.
     axis : (3,) float
         Unit paddle normal.
     target_mm : float
         Plate separation, mm.
-    squeeze, carry_info : dict
-        The records of :func:`squeeze_to_plates` and :func:`smooth_displacement`.
+    carry_info : dict
+        The record of :func:`smooth_displacement`.
     options : FEOptions
         The limits.
 
@@ -756,7 +780,8 @@ def carrying_checks(
     -------
     dict
         ``thickness_before_squeeze_mm``, ``thickness_excess_before_squeeze_mm``,
-        ``squeezed_vertices``, ``squeezed_fraction``, ``max_push_mm``,
+        ``squeezed_vertices`` (moved by the squeeze by more than ``CARRY_TOL_MM``; a vertex
+        that only touches a plate is not counted), ``squeezed_fraction``, ``max_push_mm``,
         ``smoothing_max_mm``, ``smoothing_rms_mm``, ``chest_wall_drift_mm`` (largest |x| of the
         vertices that start on the wall plane x = 0), the ``limits`` and the list of
         ``failed`` checks.
@@ -768,12 +793,14 @@ def carrying_checks(
     fin = np.concatenate(final)
     on_wall = np.abs(ref[:, 0]) <= 0.05
     drift = float(np.abs(fin[on_wall, 0]).max()) if on_wall.any() else 0.0
+    push = np.linalg.norm(np.concatenate(squeezed) - np.concatenate(carried), axis=1)
+    n_pushed = int((push > CARRY_TOL_MM).sum())
     checks = {
         "thickness_before_squeeze_mm": before,
         "thickness_excess_before_squeeze_mm": before - float(target_mm),
-        "squeezed_vertices": int(squeeze["points_moved"]),
-        "squeezed_fraction": squeeze["points_moved"] / max(n_total, 1),
-        "max_push_mm": float(max(squeeze["max_penetration_mm"], default=0.0)),
+        "squeezed_vertices": n_pushed,
+        "squeezed_fraction": n_pushed / max(n_total, 1),
+        "max_push_mm": float(push.max()) if len(push) else 0.0,
         "smoothing_max_mm": float(carry_info.get("smoothing_max_mm", 0.0)),
         "smoothing_rms_mm": float(carry_info.get("smoothing_rms_mm", 0.0)),
         "chest_wall_vertices": int(on_wall.sum()),
@@ -905,7 +932,7 @@ def compress_fe(
         [triangle_samples(s.vertices, s.faces, options.carry_grid_mm) for s in phantom.surfaces]
     )
     field, carry_info = smooth_displacement(
-        mesh.nodes, mesh.tets, u, pts, options.carry_grid_mm, cover
+        mesh.nodes, mesh.tets, u, pts, options.carry_grid_mm, cover, wall_band_mm=WALL_BAND_MM
     )
     # each surface is refined where the field bends over a triangle, so that its flat image
     # stays within CARRY_TOL_MM of the field's: the first vertices are the original ones
@@ -955,10 +982,10 @@ def compress_fe(
     checks = carrying_checks(
         references,
         [r[2] for r in refined],
+        moved_by_surface,
         list(untangled),
         axis,
         target_t,
-        squeeze,
         carry_info,
         options,
     )

@@ -282,11 +282,13 @@ def test_checks_are_measured_before_the_squeeze_and_can_fail(cc_half):
     # the same function on made-up figures past each limit names every failure
     ref = [np.array([[0.0, 0, 0], [10.0, 0, 0], [5.0, 0, 30.0]])]
     carried = [ref[0] + [0.0, 0.0, 0.0]]
-    final = [ref[0] + [3.0, 0.0, 0.0]]  # the chest-wall vertex drifted 3 mm off x = 0
-    squeeze = {"points_moved": 2, "max_penetration_mm": [4.0, 0.5]}
+    squeezed = [carried[0] + [[0, 0, 0.005], [0, 0, 0.5], [0, 0, -4.0]]]  # 2 moved > 0.01 mm
+    final = [squeezed[0] + [3.0, 0.0, 0.0]]  # the chest-wall vertex drifted 3 mm off x = 0
     info = {"smoothing_max_mm": 1.5, "smoothing_rms_mm": 0.2}
     opts = FEOptions(thickness_mm=20.0)
-    bad = carrying_checks(ref, carried, final, np.array([0.0, 0, 1]), 20.0, squeeze, info, opts)
+    axis = np.array([0.0, 0, 1])
+    bad = carrying_checks(ref, carried, squeezed, final, axis, 20.0, info, opts)
+    assert bad["squeezed_vertices"] == 2 and bad["max_push_mm"] == pytest.approx(4.0)
     assert bad["thickness_before_squeeze_mm"] == pytest.approx(30.0)
     assert set(bad["failed"]) == {
         "max_push_mm",
@@ -299,3 +301,37 @@ def test_checks_are_measured_before_the_squeeze_and_can_fail(cc_half):
         _raise_failed_checks(bad)
     with pytest.raises(CompressionError, match="max_push_mm"):
         FEOptions(thickness_mm=20.0, max_push_mm=0.0)
+
+
+def test_continuation_outside_the_mesh_keeps_the_chest_wall():
+    """Rim points beyond the coarse mesh on the wall plane stay on it (u_x = 0 at x = 0)."""
+    from scipy.spatial import Delaunay
+
+    from phantomgen.compress.fe import extend_displacement
+
+    g = np.linspace(0.0, 20.0, 5)
+    nodes = np.stack(np.meshgrid(g, g - 10, g - 10, indexing="ij"), -1).reshape(-1, 3)
+    # jitter the interior (a regular grid's Delaunay has flat tets); the wall stays at x = 0
+    rng = np.random.default_rng(1)
+    inner = np.all(np.abs(nodes - [10.0, 0, 0]) < 9.9, axis=1)
+    nodes[inner] += rng.uniform(-0.4, 0.4, (inner.sum(), 3))
+    tets = Delaunay(nodes).simplices
+    vol = np.einsum(
+        "ij,ij->i",
+        nodes[tets[:, 1]] - nodes[tets[:, 0]],
+        np.cross(nodes[tets[:, 2]] - nodes[tets[:, 0]], nodes[tets[:, 3]] - nodes[tets[:, 0]]),
+    )
+    tets = tets[np.abs(vol) > 1e-6]
+    tets[vol[np.abs(vol) > 1e-6] < 0] = tets[vol[np.abs(vol) > 1e-6] < 0][:, [1, 0, 2, 3]]
+    x, z = nodes[:, 0], nodes[:, 2]
+    u = np.stack([0.05 * x * z + 0.2 * x, 0.1 * x, -0.3 * z], axis=1)  # u_x = 0 on x = 0
+    rim = np.stack([np.zeros(4), np.zeros(4), [10.5, 11.0, 12.0, 13.0]], axis=1)
+    plain, _ = extend_displacement(nodes, tets, u, rim)
+    held, _ = extend_displacement(nodes, tets, u, rim, wall_band_mm=3.0)
+    assert np.abs(plain[:, 0]).max() > 0.05  # the nodal-mean gradient carries it off the wall
+    np.testing.assert_allclose(held[:, 0], 0.0, atol=1e-12)
+    np.testing.assert_allclose(held[:, 1:], plain[:, 1:], atol=1e-12)
+    inside = nodes[(x > 4) & (x < 16) & (np.abs(z) < 6)]
+    a, _ = extend_displacement(nodes, tets, u, inside)
+    b, _ = extend_displacement(nodes, tets, u, inside, wall_band_mm=3.0)
+    np.testing.assert_array_equal(a, b)  # inside the mesh: the FE field itself
