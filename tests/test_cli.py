@@ -106,6 +106,7 @@ def test_compress_and_validate(tmp_path, nested_phantom, capsys):
     assert "cannot be reached" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_synth_writes_a_valid_deterministic_subject(tmp_path, capsys):
     args = ["synth", "--seed", "5", "--voxel", "1.5", "--volume", "250", "--glandular", "0.3"]
     assert main([*args, "--out", str(tmp_path / "a")]) == 0
@@ -120,6 +121,7 @@ def test_synth_writes_a_valid_deterministic_subject(tmp_path, capsys):
     assert "volume_ml" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_ct_simulates_a_subject_and_rejects_one_without_labels(tmp_path, nested_phantom, capsys):
     from phantomgen.subject.ctvolume import read_ct
 

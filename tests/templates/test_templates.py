@@ -358,6 +358,7 @@ def test_shipped_library_spans_the_range_and_is_small():
         assert t.metadata["registration"]["mean_distance_mm"] < 0.2
 
 
+@pytest.mark.slow
 def test_cli_morph_and_templates(tmp_path, capsys):
     from cli import main
 
