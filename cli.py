@@ -48,6 +48,7 @@ def _fe_options(args, thickness=None, force=None):
         gravity=args.gravity,
         mesher=args.mesher,
         target_tets=args.target_tets,
+        surface_edge_mm=args.surface_edge,
         material_source=args.material_source,
         mechanics=args.materials,
         steps=args.steps,
@@ -451,6 +452,13 @@ def _compression_options(p) -> None:
     g.add_argument("--mesher", choices=["tetgen", "ftetwild"], default="tetgen")
     g.add_argument("--target-tets", type=int, default=20000, help="approximate tet count")
     g.add_argument(
+        "--surface-edge",
+        type=float,
+        default=None,
+        help="edge of the coarse outer surface, mm (default: the interior edge); 3 follows "
+        "the chest-wall rim of a 600 mL breast closely enough for the carrying checks",
+    )
+    g.add_argument(
         "--material-source",
         choices=["surfaces", "labels"],
         default="surfaces",
@@ -482,7 +490,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     c = sub.add_parser("compress", help="compress a phantom between paddles")
     c.add_argument("phantom", help="phantom folder")
-    c.add_argument("--model", choices=["fe", "simple"], default="simple")
+    c.add_argument(
+        "--model",
+        choices=["fe", "simple"],
+        default="fe",
+        help="the FE model (default) or the seed's simple model (baseline)",
+    )
     c.add_argument("--thickness", type=float, default=None, help="compressed thickness, mm")
     c.add_argument("--force", type=float, default=None, help="plate force, N (--model fe)")
     _compression_options(c)

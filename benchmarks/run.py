@@ -90,6 +90,65 @@ def _summary(out: Path, wall: float, peak_mb: float) -> dict:
     }
 
 
+README = ROOT / "README.md"
+BLOCK = ("<!-- run-figures: written by benchmarks/run.py --readme -->", "<!-- /run-figures -->")
+
+
+def readme_block(record: dict) -> str:
+    """The README's figures of ``phantomgen run``, from a record of this script."""
+    c = record["cases"]
+    env = record["environment"]
+    lines = [BLOCK[0]]
+
+    def row(name, label):
+        r = c[name]
+        st = r["stage_timings_s"]
+        stages = ", ".join(f"{k.removesuffix('_s')} {v:.0f} s" for k, v in st.items())
+        dm = r["dm_realism"]
+        dbt = "" if r["dbt_total_mas"] is None else f"; DBT {r['dbt_total_mas']:.1f} mAs"
+        force = "" if r["plate_force_N"] is None else f", {r['plate_force_N']:.1f} N"
+        lines.append(
+            f"| {label} | {r['wall_s']:.0f} s ({stages}) | {r['peak_rss_mb'] / 1024:.2f} GB | "
+            f"{r['thickness_mm']:.1f} mm{force} | {r['dm_mas']:.1f} mAs{dbt} | "
+            f"{r['dm_entrance_air_kerma_mgy']:.2f} mGy | {r['dm_mgd_mgy']:.2f} mGy | "
+            f"{dm['beta']:.2f} ± {dm['beta_std']:.2f}, FD {dm['fd']:.2f} |"
+        )
+
+    lines += [
+        "",
+        f"Measured by `python benchmarks/run.py` on {env.get('os_cpu_count', '?')} cores "
+        f"({record['timestamp_utc'][:10]}; record `benchmarks/results/run.json`), each case in "
+        "a fresh folder, one after the other:",
+        "",
+        "| case | wall time (stages) | peak memory | thickness, force | DM exposure | "
+        "entrance air kerma | DM MGD | DM β, FD |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    labels = {
+        "fe": "`phantomgen run` (FE, one projection pass)",
+        "simple": "`phantomgen run --compression simple`",
+        "before": f"before this layout (`{record['before_commit']}`: simple, projected twice)",
+    }
+    for name, label in labels.items():
+        if name in c:
+            row(name, label)
+    if "saved_s_one_projection_pass" in record:
+        lines += [
+            "",
+            f"Projecting once saves {record['saved_s_one_projection_pass']:.0f} s (simple model, "
+            "this layout against the one before); the FE compression costs "
+            f"{record.get('fe_compression_extra_s', float('nan')):.0f} s more than the simple one.",
+        ]
+    lines.append(BLOCK[1])
+    return "\n".join(lines)
+
+
+def write_readme(record: dict) -> None:
+    text = README.read_text()
+    start, end = text.index(BLOCK[0]), text.index(BLOCK[1]) + len(BLOCK[1])
+    README.write_text(text[:start] + readme_block(record) + text[end:])
+
+
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument(
@@ -98,7 +157,16 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--before", default=BEFORE, help="commit of the 'before' case")
     ap.add_argument("--keep", default=None, help="keep the run folders here (default: removed)")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "run.json"))
+    ap.add_argument(
+        "--readme",
+        action="store_true",
+        help="only rewrite README.md's figures from the record at --out (no run)",
+    )
     args = ap.parse_args(argv)
+    if args.readme:
+        record = json.loads(Path(args.out).read_text())
+        write_readme(record)
+        return record
     header = record_header(argv, script=__file__)
     cases = [c for c in args.cases.split(",") if c]
     unknown = set(cases) - set(CASES)

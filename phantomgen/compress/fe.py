@@ -826,9 +826,10 @@ def _raise_failed_checks(checks: dict) -> None:
         f"{k} = {checks[k]:.4g} (limit {checks['limits'][k]:.4g})" for k in checks["failed"]
     )
     raise FECheckError(
-        f"the carried surfaces are too far from the FE solution: {what}. A finer tet mesh "
-        "(--target-tets, a smaller surface edge) follows the fine surfaces more closely; "
-        "the limits are FEOptions.max_* (docs/compression.md, 'Checks that can fail')"
+        f"the carried surfaces are too far from the FE solution: {what}. A finer boundary "
+        "of the tet mesh follows the fine surfaces more closely (--surface-edge 3, or more "
+        "--target-tets); the limits are FEOptions.max_* (docs/compression.md, 'Checks that "
+        "can fail')"
     )
 
 
