@@ -38,7 +38,6 @@ from phantomgen.xray.project import path_lengths
 from phantomgen.xray.systems import PRESETS as SYSTEM_PRESETS
 from phantomgen.xray.systems import ImagingSystem
 
-
 #: Edge of the tet mesh's outer surface in ``run``'s FE compression, mm.  With the mesh's own
 #: (interior) edge, about 6 mm on the 600 mL default, the coarse boundary cuts the chest-wall
 #: rim and the carried rim leaves the wall by 3.1 mm at 62.6 mm (limit 2.5 mm); at 3 mm it stays
