@@ -61,9 +61,10 @@ CARRY_GRID_MM = 1.0
 # 0.04 mm between a nested surface and the parent it shares a boundary with.
 CARRY_TOL_MM = 0.01
 
-#: Band along the chest wall (mm) in which the continuation outside the mesh keeps u_x = 0
-#: (:func:`extend_displacement`): the fine surface's rim pokes up to ~3 mm past the mesh there.
-WALL_BAND_MM = 3.0
+#: Band along the chest wall (mm) over which the wall condition u_x = 0 is blended onto the
+#: breast's own wall ring (:func:`extend_displacement`); valid while the pull is below half of
+#: it (:data:`FEOptions.max_wall_pull_mm` defaults to that).
+WALL_BAND_MM = 10.0
 # Clinical reference values printed beside the results (DESIGN.md "Reference numbers").
 CLINICAL = {
     "mean_force_N": 100.0,
@@ -130,6 +131,9 @@ class FEOptions:
         band, not just the skin); at most 30 % of the carried vertices squeezed; the smoothed
         carrying field within 1 mm of the FE field at every vertex; chest-wall vertices within
         2.5 mm of the wall plane (the sliding wall holds u_x = 0 in the FE solution exactly).
+    max_wall_pull_mm : float
+        Largest pull of the breast's wall ring back onto the wall (:func:`wall_pull`); the
+        blend over :data:`WALL_BAND_MM` stays one-to-one below half the band (the default).
     """
 
     thickness_mm: float | None = None
@@ -153,6 +157,7 @@ class FEOptions:
     max_squeezed_fraction: float = 0.30
     max_smoothing_mm: float = 1.0
     max_chest_wall_drift_mm: float = 2.5
+    max_wall_pull_mm: float = 0.5 * WALL_BAND_MM
 
     def __post_init__(self):
         for name in (
@@ -160,6 +165,7 @@ class FEOptions:
             "max_squeezed_fraction",
             "max_smoothing_mm",
             "max_chest_wall_drift_mm",
+            "max_wall_pull_mm",
         ):
             v = getattr(self, name)
             if not (np.isfinite(v) and v > 0):
@@ -451,14 +457,16 @@ def extend_displacement(nodes, tets, u, points, location=None, wall_band_mm: flo
     does not tear where the nearest tet changes (the affine map of the nearest tet does), and
     an affine field is reproduced exactly inside and out.
 
-    With ``wall_band_mm`` > 0 the continuation keeps the chest-wall condition u_x = 0 on the
-    plane x = 0 (both chest-wall conditions of the FE model hold it): on the wall the
-    tangential derivatives ∂u_x/∂y and ∂u_x/∂z vanish, but the nodal-mean gradient of a wall
-    node averages tets that reach into the breast, and the fine surface's rim, which pokes a
-    few mm beyond the coarse mesh there, was carried off the wall by them (3–4 mm on the
-    default breast).  Those two derivatives are therefore faded out for closest points within
-    ``wall_band_mm`` of the wall, ``(x_p / band)`` clipped to [0, 1]; the field stays
-    continuous, and a field that already holds the condition is unchanged.
+    With ``wall_band_mm`` > 0 the chest-wall condition of the FE model, u_x = 0 on the plane
+    x = 0 (both chest-wall conditions hold it), is applied to the breast's own wall, not only
+    to the mesh's: the coarse mesh cuts the crease between the wall and the side of the breast,
+    so the fine surface's wall ring beyond it lies outside the mesh or in tets with no wall
+    node, and the field alone carried it 3–4.5 mm off the wall at the lateral rim of the
+    default breast.  Points within the band get ``u_x − φ(x) c(y, z)``, with ``c`` the field's
+    u_x at the point's projection onto the wall (zero wherever the mesh's wall face is) and
+    ``φ = 1 − x / band`` clipped to [0, 1]: continuous, unchanged where the mesh holds the
+    wall, and monotone along x while ``|c| < band / 2``, so nested surfaces cannot cross
+    (:func:`wall_pull` measures ``c``).
 
     Returns
     -------
@@ -477,13 +485,27 @@ def extend_displacement(nodes, tets, u, points, location=None, wall_band_mm: flo
         bary = trimesh.triangles.points_to_barycentric(nodes[faces[tri]], closest)
         grad = nodal_gradients(nodes, tets, u)
         g = np.einsum("pk,pkij->pij", bary, grad[faces[tri]])
-        if wall_band_mm > 0:
-            keep = np.clip(closest[:, 0] / wall_band_mm, 0.0, 1.0)
-            g[:, 0, 1:] *= keep[:, None]
         disp[out] = np.einsum("pk,pkd->pd", bary, u[faces[tri]]) + np.einsum(
             "pij,pj->pi", g, points[out] - closest
         )
+    if wall_band_mm > 0:
+        near = np.flatnonzero(points[:, 0] < wall_band_mm)
+        if near.size:
+            phi = np.clip(1.0 - points[near, 0] / wall_band_mm, 0.0, 1.0)
+            disp[near, 0] -= phi * wall_pull(nodes, tets, u, points[near])
     return disp, loc
+
+
+def wall_pull(nodes, tets, u, points) -> np.ndarray:
+    """(p,) the FE field's u_x at the points' projections onto the chest wall x = 0, mm.
+
+    Zero where the mesh's wall face is (its nodes hold u_x = 0); elsewhere, at the rim the
+    coarse mesh cuts, how far the field alone would carry the breast's wall off the wall
+    (:func:`extend_displacement` subtracts it).
+    """
+    q = np.array(points, dtype=np.float64)
+    q[:, 0] = 0.0
+    return extend_displacement(nodes, tets, u, q)[0][:, 0]
 
 
 @dataclass(frozen=True)
@@ -748,6 +770,7 @@ def carrying_checks(
     target_mm: float,
     carry_info: dict,
     options: FEOptions,
+    wall_pull_mm: float = 0.0,
 ) -> dict:
     """Figures that say how far the carried surfaces are from the FE solution, with limits.
 
@@ -775,6 +798,8 @@ def carrying_checks(
         The record of :func:`smooth_displacement`.
     options : FEOptions
         The limits.
+    wall_pull_mm : float
+        Largest |:func:`wall_pull`| over the vertices on the wall, mm.
 
     Returns
     -------
@@ -783,8 +808,8 @@ def carrying_checks(
         ``squeezed_vertices`` (moved by the squeeze by more than ``CARRY_TOL_MM``; a vertex
         that only touches a plate is not counted), ``squeezed_fraction``, ``max_push_mm``,
         ``smoothing_max_mm``, ``smoothing_rms_mm``, ``chest_wall_drift_mm`` (largest |x| of the
-        vertices that start on the wall plane x = 0), the ``limits`` and the list of
-        ``failed`` checks.
+        vertices that start on the wall plane x = 0, after everything), ``wall_pull_mm``, the
+        ``limits`` and the list of ``failed`` checks.
     """
     za = carried[0] @ axis
     before = float(za.max() - za.min())
@@ -805,12 +830,14 @@ def carrying_checks(
         "smoothing_rms_mm": float(carry_info.get("smoothing_rms_mm", 0.0)),
         "chest_wall_vertices": int(on_wall.sum()),
         "chest_wall_drift_mm": drift,
+        "wall_pull_mm": float(wall_pull_mm),
     }
     limits = {
         "max_push_mm": options.max_push_mm,
         "squeezed_fraction": options.max_squeezed_fraction,
         "smoothing_max_mm": options.max_smoothing_mm,
         "chest_wall_drift_mm": options.max_chest_wall_drift_mm,
+        "wall_pull_mm": options.max_wall_pull_mm,
         # both plates pushing their most: the excess is the sum of the two pushes
         "thickness_excess_before_squeeze_mm": 2.0 * options.max_push_mm,
     }
@@ -980,6 +1007,9 @@ def compress_fe(
         for s, v, f in zip(phantom.surfaces, untangled, faces, strict=True)
     )
     times["untangle_s"] = time.perf_counter() - t0
+    ref_all = np.concatenate(references)
+    on_wall = ref_all[np.abs(ref_all[:, 0]) <= 0.05]
+    pull = wall_pull(mesh.nodes, mesh.tets, u, on_wall) if len(on_wall) else np.zeros(1)
     checks = carrying_checks(
         references,
         [r[2] for r in refined],
@@ -989,6 +1019,7 @@ def compress_fe(
         target_t,
         carry_info,
         options,
+        wall_pull_mm=float(np.abs(pull).max()),
     )
 
     record = _record(

@@ -38,12 +38,6 @@ from phantomgen.xray.project import path_lengths
 from phantomgen.xray.systems import PRESETS as SYSTEM_PRESETS
 from phantomgen.xray.systems import ImagingSystem
 
-#: Edge of the tet mesh's outer surface in ``run``'s FE compression, mm.  With the mesh's own
-#: (interior) edge, about 6 mm on the 600 mL default, the coarse boundary cuts the chest-wall
-#: rim and the carried rim leaves the wall by 3.1 mm at 62.6 mm (limit 2.5 mm); at 3 mm it stays
-#: within 1.8 mm (docs/compression.md, "Checks that can fail").
-RUN_SURFACE_EDGE_MM = 3.0
-
 
 class RunConfigError(PhantomgenError):
     """``phantomgen run`` settings that do not go together."""
@@ -75,8 +69,7 @@ class RunConfig:
     image_seed : int
         Noise seed of the images.
     fe : FEOptions or None
-        FE settings other than thickness, force and view (default: ``FEOptions()``'s with a
-        :data:`RUN_SURFACE_EDGE_MM` boundary).
+        FE settings other than thickness, force and view (default: ``FEOptions()``'s).
     """
 
     compression: str = "fe"
@@ -106,7 +99,7 @@ class RunConfig:
             raise RunConfigError(f"dbt_binning must be >= 1, got {self.dbt_binning!r}")
 
     def fe_options(self) -> FEOptions:
-        base = self.fe or FEOptions(thickness_mm=1.0, surface_edge_mm=RUN_SURFACE_EDGE_MM)
+        base = self.fe or FEOptions(thickness_mm=1.0)
         return replace(
             base, thickness_mm=self.thickness_mm, force_n=self.force_n, view=self.view.lower()
         )

@@ -287,7 +287,7 @@ def test_checks_are_measured_before_the_squeeze_and_can_fail(cc_half):
     info = {"smoothing_max_mm": 1.5, "smoothing_rms_mm": 0.2}
     opts = FEOptions(thickness_mm=20.0)
     axis = np.array([0.0, 0, 1])
-    bad = carrying_checks(ref, carried, squeezed, final, axis, 20.0, info, opts)
+    bad = carrying_checks(ref, carried, squeezed, final, axis, 20.0, info, opts, 5.5)
     assert bad["squeezed_vertices"] == 2 and bad["max_push_mm"] == pytest.approx(4.0)
     assert bad["thickness_before_squeeze_mm"] == pytest.approx(30.0)
     assert set(bad["failed"]) == {
@@ -295,6 +295,7 @@ def test_checks_are_measured_before_the_squeeze_and_can_fail(cc_half):
         "squeezed_fraction",
         "smoothing_max_mm",
         "chest_wall_drift_mm",
+        "wall_pull_mm",
         "thickness_excess_before_squeeze_mm",
     }
     with pytest.raises(FECheckError, match="max_push_mm = 4"):
@@ -304,10 +305,10 @@ def test_checks_are_measured_before_the_squeeze_and_can_fail(cc_half):
 
 
 def test_continuation_outside_the_mesh_keeps_the_chest_wall():
-    """Rim points beyond the coarse mesh on the wall plane stay on it (u_x = 0 at x = 0)."""
+    """The breast's wall ring beyond the coarse mesh stays on the wall (u_x = 0 at x = 0)."""
     from scipy.spatial import Delaunay
 
-    from phantomgen.compress.fe import extend_displacement
+    from phantomgen.compress.fe import extend_displacement, wall_pull
 
     g = np.linspace(0.0, 20.0, 5)
     nodes = np.stack(np.meshgrid(g, g - 10, g - 10, indexing="ij"), -1).reshape(-1, 3)
@@ -331,7 +332,14 @@ def test_continuation_outside_the_mesh_keeps_the_chest_wall():
     assert np.abs(plain[:, 0]).max() > 0.05  # the nodal-mean gradient carries it off the wall
     np.testing.assert_allclose(held[:, 0], 0.0, atol=1e-12)
     np.testing.assert_allclose(held[:, 1:], plain[:, 1:], atol=1e-12)
+    # where the mesh holds the wall the pull is zero: the FE field itself
     inside = nodes[(x > 4) & (x < 16) & (np.abs(z) < 6)]
     a, _ = extend_displacement(nodes, tets, u, inside)
-    b, _ = extend_displacement(nodes, tets, u, inside, wall_band_mm=3.0)
-    np.testing.assert_array_equal(a, b)  # inside the mesh: the FE field itself
+    b, _ = extend_displacement(nodes, tets, u, inside, wall_band_mm=10.0)
+    np.testing.assert_allclose(a, b, atol=1e-12)
+    np.testing.assert_allclose(wall_pull(nodes, tets, u, inside), 0.0, atol=1e-12)
+    assert np.abs(wall_pull(nodes, tets, u, rim)).max() > 0.05
+    # one-to-one along x across the band: x + u_x grows with x at the rim's height
+    line = np.stack([np.linspace(-2, 12, 57), np.zeros(57), np.full(57, 12.0)], axis=1)
+    moved = line[:, 0] + extend_displacement(nodes, tets, u, line, wall_band_mm=10.0)[0][:, 0]
+    assert np.all(np.diff(moved) > 0)
