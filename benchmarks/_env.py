@@ -25,7 +25,7 @@ from collections.abc import Sequence
 from datetime import UTC, datetime
 from pathlib import Path
 
-__all__ = ["ROOT", "THREAD_VARS", "environment", "record_header"]
+__all__ = ["ROOT", "THREAD_VARS", "environment", "record_header", "reset_peak_rss", "rss_bytes"]
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -208,3 +208,33 @@ def record_header(
         "timestamp_utc": datetime.now(UTC).isoformat(timespec="seconds"),
         "environment": environment(packages),
     }
+
+
+def rss_bytes() -> tuple[int, int]:
+    """(current, peak) resident set size of this process, bytes.
+
+    From ``/proc/self/status`` (VmRSS, VmHWM): unlike ``ru_maxrss``, which keeps
+    the parent's high-water mark across fork + exec, VmHWM belongs to this
+    process image and can be reset (:func:`reset_peak_rss`).
+    """
+    import resource
+
+    vals = {}
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith(("VmRSS:", "VmHWM:")):
+                vals[line[:5]] = int(line.split()[1]) * 1024
+        return vals["VmRSS"], vals["VmHWM"]
+    except (OSError, KeyError):  # not Linux: ru_maxrss (KiB on Linux, bytes on macOS)
+        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+        peak *= 1 if sys.platform == "darwin" else 1024
+        return peak, peak
+
+
+def reset_peak_rss() -> None:
+    """Reset VmHWM to the current RSS (Linux >= 4.0); a no-op elsewhere."""
+    try:
+        Path("/proc/self/clear_refs").write_text("5")
+    except OSError:
+        pass
+

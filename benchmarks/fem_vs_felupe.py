@@ -137,7 +137,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from _env import record_header
+from _env import record_header, rss_bytes
 
 MIB = 1 << 20
 MN_PER_N = 1000.0  # kPa·mm² = mN
@@ -223,27 +223,6 @@ def closed_form_cube(stretch: float = STRETCH) -> dict:
 
 
 # --------------------------------------------------------------------------- memory
-
-
-def _rss() -> tuple[int, int]:
-    """(current, peak) resident set size of this process, bytes (VmRSS, VmHWM)."""
-    vals = {}
-    try:
-        for line in Path("/proc/self/status").read_text().splitlines():
-            if line.startswith(("VmRSS:", "VmHWM:")):
-                vals[line[:5]] = int(line.split()[1]) * 1024
-        return vals["VmRSS"], vals["VmHWM"]
-    except (OSError, KeyError):
-        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-        peak *= 1 if sys.platform == "darwin" else 1024
-        return peak, peak
-
-
-def _reset_peak_rss() -> None:
-    try:
-        Path("/proc/self/clear_refs").write_text("5")
-    except OSError:
-        pass
 
 
 def _ru_maxrss() -> int:
@@ -463,8 +442,8 @@ def worker(spec_path: str) -> dict:
         import felupe  # noqa: F401
         import pypardiso  # noqa: F401
     gc.collect()
-    _reset_peak_rss()
-    rss0 = _rss()[0]
+    reset_peak_rss()
+    rss0 = rss_bytes()[0]
     c0 = resource.getrusage(resource.RUSAGE_SELF)
     if spec["code"] == "fem":
         out = run_fem(spec["geometry"], X, T, spec["steps"], spec["tol"])
@@ -480,7 +459,7 @@ def worker(spec_path: str) -> dict:
             spec["parallel"],
         )
     c1 = resource.getrusage(resource.RUSAGE_SELF)
-    rss1 = _rss()[1]
+    rss1 = rss_bytes()[1]
     out.update(
         cpu_s=(c1.ru_utime + c1.ru_stime) - (c0.ru_utime + c0.ru_stime),
         peak_rss_mib=rss1 / MIB,

@@ -106,7 +106,7 @@ import tracemalloc
 from pathlib import Path
 
 import numpy as np
-from _env import record_header
+from _env import record_header, rss_bytes
 
 from phantomgen.core.geometry import SIEMENS_LIKE, View, breast_views
 from phantomgen.xray.project import path_lengths
@@ -186,33 +186,6 @@ def _cpu_s() -> float:
     return r.ru_utime + r.ru_stime
 
 
-def _rss() -> tuple[int, int]:
-    """(current, peak) resident set size of this process, bytes.
-
-    From ``/proc/self/status`` (VmRSS, VmHWM): unlike ``ru_maxrss``, which keeps
-    the parent's high-water mark across fork + exec, VmHWM belongs to this
-    process image and can be reset (:func:`_reset_peak_rss`).
-    """
-    vals = {}
-    try:
-        for line in Path("/proc/self/status").read_text().splitlines():
-            if line.startswith(("VmRSS:", "VmHWM:")):
-                vals[line[:5]] = int(line.split()[1]) * 1024
-        return vals["VmRSS"], vals["VmHWM"]
-    except (OSError, KeyError):  # not Linux: ru_maxrss (KiB on Linux, bytes on macOS)
-        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-        peak *= 1 if sys.platform == "darwin" else 1024
-        return peak, peak
-
-
-def _reset_peak_rss() -> None:
-    """Reset VmHWM to the current RSS (Linux >= 4.0); a no-op elsewhere."""
-    try:
-        Path("/proc/self/clear_refs").write_text("5")
-    except OSError:
-        pass
-
-
 def ours_image(meshes, view: View, crossings: bool = False):
     """Σ over surfaces of path_lengths (float64 sum of the float32 images)."""
     total = np.zeros(view.shape, dtype=np.float64)
@@ -269,8 +242,8 @@ def worker(spec_path: str) -> dict:
     if spec["method"] != "ours":
         import trimesh.ray.ray_pyembree  # noqa: F401  (import time is not build time)
     gc.collect()
-    _reset_peak_rss()
-    rss0 = _rss()[0]  # interpreter + libraries + the mesh
+    reset_peak_rss()
+    rss0 = rss_bytes()[0]  # interpreter + libraries + the mesh
     out: dict = {"method": spec["method"], "repeats": spec["repeats"]}
     saved = {}
     walls, cpus = [], []
@@ -283,7 +256,7 @@ def worker(spec_path: str) -> dict:
                     saved[f"img{k}"] = img
             walls.append(time.perf_counter() - t0)
             cpus.append(_cpu_s() - c0)
-        rss1 = _rss()[1]
+        rss1 = rss_bytes()[1]
         if spec.get("tracemalloc", True):
             tracemalloc.start()
             crossings = 0
@@ -310,7 +283,7 @@ def worker(spec_path: str) -> dict:
             walls.append(t2 - t0)
             cpus.append(_cpu_s() - c0)
             del proj
-        rss1 = _rss()[1]
+        rss1 = rss_bytes()[1]
         best = int(np.argmin(walls))
         out.update(build_s=builds[best], trace_s=traces[best], hits=hits)
         out["builds_s"], out["traces_s"] = builds, traces
