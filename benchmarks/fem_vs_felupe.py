@@ -137,7 +137,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from _env import record_header, rss_bytes
+from _env import record_header, reset_peak_rss, rss_bytes
 
 MIB = 1 << 20
 MN_PER_N = 1000.0  # kPa·mm² = mN

@@ -106,7 +106,7 @@ import tracemalloc
 from pathlib import Path
 
 import numpy as np
-from _env import record_header, rss_bytes
+from _env import record_header, reset_peak_rss, rss_bytes
 
 from phantomgen.core.geometry import SIEMENS_LIKE, View, breast_views
 from phantomgen.xray.project import path_lengths
