@@ -74,15 +74,7 @@ from __future__ import annotations
 
 import os
 
-_THREAD_VARS = (
-    "OMP_NUM_THREADS",
-    "MKL_NUM_THREADS",
-    "OPENBLAS_NUM_THREADS",
-    "NUMEXPR_NUM_THREADS",
-    "VECLIB_MAXIMUM_THREADS",
-    "TBB_NUM_THREADS",
-    "EMBREE_NUM_THREADS",
-)
+from _env import THREAD_VARS as _THREAD_VARS  # stdlib only: safe before numpy
 for _var in _THREAD_VARS:
     os.environ[_var] = "1"
 try:
