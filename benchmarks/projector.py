@@ -75,6 +75,7 @@ from __future__ import annotations
 import os
 
 from _env import THREAD_VARS as _THREAD_VARS  # stdlib only: safe before numpy
+
 for _var in _THREAD_VARS:
     os.environ[_var] = "1"
 try:
