@@ -1,15 +1,19 @@
 """phantomgen: computational breast phantoms and x-ray imaging of them.
 
-Stages (each a plain function on plain data): synthetic subjects
-(:mod:`phantomgen.subject.synth`), label volume -> surfaces (:mod:`phantomgen.subject.surfaces`),
-the seed paper's simple compression (:mod:`phantomgen.compress.simple`), cone-beam
-geometry (:mod:`phantomgen.core.geometry`) and the L-buffer projector
-(:mod:`phantomgen.xray.project`).
+One subpackage per stage of CT → subject → surfaces → compressed → path lengths → images:
+:mod:`phantomgen.core` (data types, the compressed state, folder I/O, geometry, validation),
+:mod:`phantomgen.subject` (synthetic subjects, breast CT, segmentation, surfaces),
+:mod:`phantomgen.compress` (the seed's simple model and the FE model),
+:mod:`phantomgen.xray` (projector, imaging chain, dosimetry), :mod:`phantomgen.analysis`
+(realism) and :mod:`phantomgen.pipeline` (``phantomgen run``).  docs/moved.md lists where the
+modules of the flat layout went.
 """
 
+from phantomgen.core.errors import PhantomgenError
 from phantomgen.core.folder import read_phantom, write_phantom
 from phantomgen.core.phantom import (
     SEED_LABELS,
+    CompressionState,
     LabelVolume,
     PhantomFormatError,
     Surface,
@@ -19,8 +23,10 @@ from phantomgen.core.version import __version__
 
 __all__ = [
     "SEED_LABELS",
+    "CompressionState",
     "LabelVolume",
     "PhantomFormatError",
+    "PhantomgenError",
     "Surface",
     "SurfacePhantom",
     "__version__",
