@@ -64,11 +64,11 @@ def _dm_realism(images: Path) -> dict:
 
 
 def _summary(out: Path, wall: float, peak_mb: float) -> dict:
-    doc = json.loads((out / "run.json").read_text())
-    dm = json.loads((out / "images" / "dm.json").read_text())
+    doc = json.loads((out / "run.json").read_text(encoding="utf-8"))
+    dm = json.loads((out / "images" / "dm.json").read_text(encoding="utf-8"))
     dbt_path = out / "images" / "dbt.json"
-    dbt = json.loads(dbt_path.read_text()) if dbt_path.is_file() else None
-    comp = json.loads((out / "compressed" / "compression.json").read_text())
+    dbt = json.loads(dbt_path.read_text(encoding="utf-8")) if dbt_path.is_file() else None
+    comp = json.loads((out / "compressed" / "compression.json").read_text(encoding="utf-8"))
     size = sum(p.stat().st_size for p in out.rglob("*") if p.is_file())
     return {
         "wall_s": wall,
@@ -144,9 +144,9 @@ def readme_block(record: dict) -> str:
 
 
 def write_readme(record: dict) -> None:
-    text = README.read_text()
+    text = README.read_text(encoding="utf-8")
     start, end = text.index(BLOCK[0]), text.index(BLOCK[1]) + len(BLOCK[1])
-    README.write_text(text[:start] + readme_block(record) + text[end:])
+    README.write_text(text[:start] + readme_block(record) + text[end:], encoding="utf-8")
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -164,7 +164,7 @@ def main(argv: list[str] | None = None) -> dict:
     )
     args = ap.parse_args(argv)
     if args.readme:
-        record = json.loads(Path(args.out).read_text())
+        record = json.loads(Path(args.out).read_text(encoding="utf-8"))
         write_readme(record)
         return record
     header = record_header(argv, script=__file__)
@@ -236,7 +236,7 @@ def main(argv: list[str] | None = None) -> dict:
     if "fe" in c and "simple" in c:
         record["fe_compression_extra_s"] = c["fe"]["wall_s"] - c["simple"]["wall_s"]
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(record, indent=1) + "\n")
+    Path(args.out).write_text(json.dumps(record, indent=1) + "\n", encoding="utf-8")
     print(json.dumps(record, indent=1))
     return record
 

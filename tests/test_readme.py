@@ -21,8 +21,8 @@ def _bench_run():
 
 def test_readme_figures_match_the_run_record():
     bench = _bench_run()
-    record = json.loads((ROOT / "benchmarks" / "results" / "run.json").read_text())
-    readme = (ROOT / "README.md").read_text()
+    record = json.loads((ROOT / "benchmarks" / "results" / "run.json").read_text(encoding="utf-8"))
+    readme = (ROOT / "README.md").read_text(encoding="utf-8")
     start, end = readme.index(bench.BLOCK[0]), readme.index(bench.BLOCK[1]) + len(bench.BLOCK[1])
     assert readme[start:end] == bench.readme_block(record)
     fe = record["cases"]["fe"]
