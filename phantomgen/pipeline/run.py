@@ -204,13 +204,16 @@ def run(
 
     # 2. Compression (FE by default; the seed's simple model as baseline).
     t0 = time.perf_counter()
-    comp_params = {k: v for k, v in params.items() if k not in ("imaging", "dbt", "image_seed")}
+    imaging_keys = ("imaging", "dbt", "dbt_binning", "image_seed")
+    comp_params = {k: v for k, v in params.items() if k not in imaging_keys}
     comp_digest = _digest({"subject": subject_digest, **comp_params, "v": __version__})
     comp_dir = out / "compressed"
     compressed = _reuse(comp_dir, comp_digest)
     if compressed is None:
         report(f"{config.compression} compression", 0, 1)
-        (comp_dir / ".digest").unlink(missing_ok=True)
+        # a stale stage's files must not sit beside the new ones (another model's FE mesh)
+        for name in (".digest", "fe_mesh.vtu", "force_thickness.png", "compression.json"):
+            (comp_dir / name).unlink(missing_ok=True)
         if config.compression == "fe":
             result = compress_fe(phantom, config.fe_options(), progress=fe_progress)
             write_fe_compression(result, comp_dir)
@@ -220,7 +223,7 @@ def run(
             write_phantom(compressed, comp_dir)
             atomic_write_json(comp_dir / "compression.json", comp_record)
         atomic_write_bytes(comp_dir / ".digest", comp_digest.encode())
-    comp_record = json.loads((comp_dir / "compression.json").read_text())
+    comp_record = json.loads((comp_dir / "compression.json").read_text(encoding="utf-8"))
     report(f"{config.compression} compression", 1, 1)
     timings["compression_s"] = time.perf_counter() - t0
 
