@@ -140,7 +140,7 @@ def _one(ph, options) -> dict:
     return out
 
 
-def grid(subjects, source: str = "synth", seed: int = 1) -> dict:
+def grid(subjects, source: str = "synth", seed: int = 1, surface_edge_mm=None) -> dict:
     from phantomgen.compress.fe import FEOptions
     from phantomgen.subject.synth import SubjectParams, synthesize_phantom
     from templates import DEFAULT_REQUEST, MorphRequest, morph
@@ -190,7 +190,7 @@ def grid(subjects, source: str = "synth", seed: int = 1) -> dict:
                 }
             )
         for view, t, label in cases:
-            r = _one(ph, FEOptions(thickness_mm=t, view=view))
+            r = _one(ph, FEOptions(thickness_mm=t, view=view, surface_edge_mm=surface_edge_mm))
             r.update(
                 volume_ml=vol,
                 glandular_fraction=gf,
@@ -282,6 +282,12 @@ def main(argv=None) -> int:
         default=1,
         help="subject seed of the grid (synth and morph)",
     )
+    ap.add_argument(
+        "--surface-edge",
+        type=float,
+        default=None,
+        help="grid: edge of the tet mesh's outer surface, mm (default: the interior edge)",
+    )
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     if args.child:
@@ -291,7 +297,8 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     if args.grid:
         pairs = [tuple(float(x) for x in p.split(":")) for p in args.subjects.split(",")]
-        result = grid(pairs, args.source, args.seed)
+        result = grid(pairs, args.source, args.seed, args.surface_edge)
+        result["surface_edge_mm"] = args.surface_edge
         result["source"] = args.source
         result["seed"] = args.seed
     elif args.compare:
