@@ -7,7 +7,6 @@ library comes from simulated CT + segmentation; that build is tools/build_templa
 from __future__ import annotations
 
 import json
-import re
 
 import numpy as np
 import pytest
@@ -353,8 +352,8 @@ def test_shipped_library_spans_the_range_and_is_small():
     assert size <= 40e6
     for t in lib.templates:  # every template went through CT simulation + segmentation
         prov = t.metadata["source"]["provenance"]
-        # the library was built before the subpackage layout: the old module path is history
-        assert re.search(r"phantomgen(\.subject)?\.segment", prov["source"])
+        # the library was built before the subpackage layout: its provenance keeps that path
+        assert "phantomgen.segment" in prov["source"]
         assert t.metadata["registration"]["mean_distance_mm"] < 0.2
 
 
