@@ -6,6 +6,12 @@ import argparse
 import sys
 from pathlib import Path
 
+from phantomgen.core.errors import PhantomgenError
+
+
+class UsageError(PhantomgenError):
+    """Options that do not fit together (or a value argparse cannot check)."""
+
 
 def _progress_bar():
     from tqdm import tqdm
@@ -75,21 +81,18 @@ def _fe_progress():
 
 def cmd_compress(args) -> int:
     from phantomgen.compress.simple import compress_simple
-    from phantomgen.core.atomic import atomic_write_json
     from phantomgen.core.folder import read_phantom, write_phantom
 
-    phantom = read_phantom(args.phantom)
     if (args.thickness is None) == (args.force is None):
-        raise SystemExit("phantomgen compress: give exactly one of --thickness MM or --force N")
+        raise UsageError("give exactly one of --thickness MM or --force N")
+    if args.model == "simple" and args.thickness is None:
+        raise UsageError(
+            "the simple model has no forces; give --thickness MM (or use --model fe for --force)"
+        )
+    phantom = read_phantom(args.phantom)
     if args.model == "simple":
-        if args.thickness is None:
-            raise SystemExit(
-                "phantomgen compress: the simple model has no forces; give --thickness MM "
-                "(or use --model fe for --force)"
-            )
         compressed, record = compress_simple(phantom, args.thickness, args.view, args.mlo_angle)
-        write_phantom(compressed, args.out)
-        atomic_write_json(Path(args.out) / "compression.json", record)
+        write_phantom(compressed, args.out, extra={"compression.json": record})
         print(
             f"compressed to {record['thickness_reached_mm']:.3f} mm "
             f"(volume change {record['max_abs_relative_volume_change']:.2e}); wrote {args.out}"
@@ -98,14 +101,15 @@ def cmd_compress(args) -> int:
     from phantomgen.compress.fe import compress_fe, write_fe_compression
 
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    options = _fe_options(args, args.thickness, args.force)
     report, bar = _fe_progress()
     try:
+        # the solver saves its last converged state only on failure, beside (not in) --out
         res = compress_fe(
             phantom,
-            _fe_options(args, args.thickness, args.force),
+            options,
             progress=report,
-            checkpoint=out / "fe_last_converged.npz",
+            checkpoint=out.parent / f"{out.name}.fe_last_converged.npz",
         )
     finally:
         bar.close()
@@ -129,26 +133,25 @@ def cmd_compress(args) -> int:
 
 def cmd_compare(args) -> int:
     from phantomgen.compress.fe import write_fe_compression
-    from phantomgen.core.atomic import atomic_write_json
-    from phantomgen.core.folder import read_phantom, write_phantom
+    from phantomgen.core.atomic import atomic_folder
+    from phantomgen.core.folder import read_phantom, write_files, write_phantom
     from phantomgen.pipeline.compare import compare_models, comparison_figure
 
     if (args.thickness is None) == (args.force is None):
-        raise SystemExit("phantomgen compare: give exactly one of --thickness MM or --force N")
+        raise UsageError("give exactly one of --thickness MM or --force N")
+    options = _fe_options(args, args.thickness, args.force)
     phantom = read_phantom(args.phantom)
-    out = Path(args.out)
     report, bar = _fe_progress()
     try:
-        table, simple, fe, images = compare_models(
-            phantom, _fe_options(args, args.thickness, args.force), progress=report
-        )
+        table, simple, fe, images = compare_models(phantom, options, progress=report)
     finally:
         bar.close()
-    write_phantom(simple[0], out / "simple")
-    atomic_write_json(out / "simple" / "compression.json", simple[1])
-    write_fe_compression(fe, out / "fe")
-    comparison_figure(phantom, simple, fe, images, out / "comparison.png")
-    atomic_write_json(out / "comparison.json", table)
+    with atomic_folder(args.out) as out:
+        write_phantom(simple[0], out / "simple", extra={"compression.json": simple[1]})
+        write_fe_compression(fe, out / "fe")
+        comparison_figure(phantom, simple, fe, images, out / "comparison.png")
+        write_files(out, {"comparison.json": table})
+    out = Path(args.out)
     s, f = table["simple"], table["fe"]
     rows = [
         ("projected area (mm²)", s["projected_area_mm2"], f["projected_area_mm2"]),
@@ -194,7 +197,7 @@ def _shape_coords(text: str | None):
     try:
         return tuple(float(c) for c in text.split(",") if c.strip())
     except ValueError as exc:
-        raise ValueError(
+        raise UsageError(
             f"--shape wants comma-separated numbers like 1.0,-0.5, got {text!r}"
         ) from exc
 
@@ -283,22 +286,19 @@ def cmd_run(args) -> int:
     print(
         f"wrote {Path(args.out) / 'run.json'} ({len(doc['projections'])} views, {total:.0f} s; "
         f"{config.compression} {config.view.upper()} at {dm['thickness_mm']:.1f} mm, "
-        f"DM {dm['total_mas']:.1f} mAs, MGD "
-        + ("n/a" if mgd is None else f"{mgd:.2f} mGy")
-        + ")"
+        f"DM {dm['total_mas']:.1f} mAs, MGD " + ("n/a" if mgd is None else f"{mgd:.2f} mGy") + ")"
     )
     return 0
 
 
 def cmd_morph(args) -> int:
-    from phantomgen.core.atomic import atomic_write_json
     from phantomgen.core.folder import write_phantom
     from templates import MorphRequest, draw_size_density, load_library, morph
 
     volume, density, birads = args.volume, args.density, None
     if volume is None or density is None:  # drawn jointly: denser breasts are smaller
         if args.birads is not None and density is not None:
-            raise ValueError("--birads draws the density; drop --density or --birads")
+            raise UsageError("--birads draws the density; drop --density or --birads")
         drawn = draw_size_density(args.seed, birads=args.birads)
         volume = drawn.volume_ml if volume is None else volume
         density = drawn.glandular_fraction if density is None else density
@@ -315,9 +315,10 @@ def cmd_morph(args) -> int:
     )
     library = load_library(args.templates)
     phantom = morph(request, library, progress=_progress_bar())
-    path = write_phantom(phantom, args.out)
+    path = write_phantom(
+        phantom, args.out, extra={"morph.json": {**phantom.provenance, "drawn_birads": birads}}
+    )
     m = phantom.provenance["measured"]
-    atomic_write_json(Path(args.out) / "morph.json", {**phantom.provenance, "drawn_birads": birads})
     used = ", ".join(f"{t['name']} ({t['weight']:.2f})" for t in phantom.provenance["templates"])
     print(
         f"wrote {path}: {m['volume_ml']:.1f} mL, glandular fraction "
@@ -341,12 +342,23 @@ def cmd_templates(args) -> int:
             )
         return 0
     if args.templates is None:
-        raise ValueError(
+        raise UsageError(
             "templates add needs --templates DIR (your library; it starts as a copy of the "
             "shipped one)"
         )
-    init_library(args.templates)
-    tpl = add_template(args.subject, args.templates, name=args.name, replace=args.replace)
+    library = Path(args.templates)
+    if (library / "library.json").is_file():
+        tpl = add_template(args.subject, library, name=args.name, replace=args.replace)
+    else:  # a new library: the copy and the template land together or not at all
+        from phantomgen.core.atomic import atomic_folder
+
+        if library.exists() and any(library.iterdir()):
+            raise UsageError(
+                f"--templates {library}: exists and is not a template library; pick a new folder"
+            )
+        with atomic_folder(library) as tmp:
+            init_library(tmp)
+            tpl = add_template(args.subject, tmp, name=args.name, replace=args.replace)
     md = tpl.metadata
     print(
         f"added {tpl.name} to {args.templates}: {md['volume_ml']:.1f} mL, glandular "
@@ -356,34 +368,35 @@ def cmd_templates(args) -> int:
 
 
 def cmd_image(args) -> int:
-    from phantomgen.core.atomic import atomic_write_json
-    from phantomgen.core.folder import read_phantom
+    from phantomgen.core.atomic import atomic_folder
+    from phantomgen.core.folder import read_phantom, write_files
     from phantomgen.core.version import __version__
     from phantomgen.xray.imaging import ExposureSettings, simulate, write_images
     from phantomgen.xray.systems import load_system
 
-    phantom = read_phantom(args.phantom)
     system = load_system(args.system)
     settings = ExposureSettings(
         mas=args.mas, scatter=not args.no_scatter, noise=not args.no_noise, seed=args.seed
     )
+    phantom = read_phantom(args.phantom)
     views, record = simulate(phantom, system, args.mode, settings, progress=_progress_bar())
-    written = write_images(
-        views,
-        record,
-        system,
-        args.out,
-        laterality=args.laterality,
-        subject_id=str(phantom.provenance.get("seed", "phantomgen")),
-    )
-    doc = {
-        "software": {"phantomgen": __version__},
-        "phantom": str(args.phantom),
-        "system": system.to_dict(),
-        **record,
-        "files": written,
-    }
-    atomic_write_json(Path(args.out) / "image.json", doc)
+    with atomic_folder(args.out) as out:
+        written = write_images(
+            views,
+            record,
+            system,
+            out,
+            laterality=args.laterality,
+            subject_id=str(phantom.provenance.get("seed", "phantomgen")),
+        )
+        doc = {
+            "software": {"phantomgen": __version__},
+            "phantom": str(args.phantom),
+            "system": system.to_dict(),
+            **record,
+            "files": written,
+        }
+        write_files(out, {"image.json": doc})
     print(
         f"wrote {len(written)} files to {args.out}: {record['views']} view(s), "
         f"{record['total_mas']:.1f} mAs, "
@@ -516,9 +529,7 @@ def build_parser() -> argparse.ArgumentParser:
     j.add_argument("--path-length", required=True, help="output .npy, (rows, cols) float32 mm")
     j.set_defaults(func=cmd_project)
 
-    r = sub.add_parser(
-        "run", help="a subject, FE-compressed, projected once and imaged (DM + DBT)"
-    )
+    r = sub.add_parser("run", help="a subject, FE-compressed, projected once and imaged (DM + DBT)")
     r.add_argument("--out", default="phantomgen-run", help="output folder")
     r.add_argument(
         "--subject",
@@ -642,11 +653,45 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _output(args) -> tuple[Path, str] | None:
+    """The command's output path and whether it is a folder or a file (``None``: none)."""
+    if args.command == "project":
+        return Path(args.path_length), "file"
+    if args.command == "ct":
+        return Path(args.out), "file"
+    if args.command == "templates":
+        adding = args.action == "add" and args.templates
+        return (Path(args.templates), "library") if adding else None
+    if args.command == "analyze":
+        out = args.out or str(Path(args.image).with_suffix("")) + "_analysis"
+        return Path(out), "folder"
+    out = getattr(args, "out", None)
+    return None if out is None else (Path(out), "folder")
+
+
 def main(argv: list[str] | None = None) -> int:
+    """Run one command. A named problem (:class:`PhantomgenError`) is one line on stderr and
+    exit code 2; so is an operating-system refusal (a full disk, a permission); anything
+    else is a bug and keeps its traceback."""
+    from phantomgen.core.atomic import check_output_file, check_output_folder, output_lock
+
     args = build_parser().parse_args(argv)
     try:
-        return args.func(args)
-    except (ValueError, OSError) as exc:  # every PhantomgenError is a ValueError
+        output = _output(args)
+        if output is None:
+            return args.func(args)
+        path, kind = output
+        # found in a second, not after minutes of work; the lock refuses a second writer
+        if kind == "file":
+            check_output_file(path)
+        elif kind == "folder":
+            check_output_folder(path)
+        with output_lock(path):
+            return args.func(args)
+    except PhantomgenError as exc:
+        print(f"phantomgen {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # the machine refused (disk full, permission), not a bug
         print(f"phantomgen {args.command}: error: {exc}", file=sys.stderr)
         return 2
 

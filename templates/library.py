@@ -19,6 +19,7 @@ The default library (``templates/data/library``) is built by ``tools/build_templ
 
 from __future__ import annotations
 
+import io
 import json
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -26,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from phantomgen.core.atomic import atomic_save_npy, atomic_write_bytes, atomic_write_json
+from phantomgen.core.atomic import atomic_write_bytes, atomic_write_json
 from phantomgen.core.errors import PhantomgenError
 from phantomgen.core.folder import ply_bytes, read_mesh, read_phantom, write_phantom
 from phantomgen.core.phantom import (
@@ -193,7 +194,10 @@ def build_reference(subject: SurfacePhantom, library: str | Path, faces: int = R
 
 
 def _write_index(folder: Path) -> None:
-    names = sorted(p.parent.name for p in folder.glob("*/template.json"))
+    # hidden folders are a writer's temporary copies (core.atomic.atomic_folder)
+    names = sorted(
+        p.parent.name for p in folder.glob("*/template.json") if not p.parent.name.startswith(".")
+    )
     atomic_write_json(
         folder / "library.json",
         {
@@ -294,9 +298,14 @@ def add_template(
         "source": {"subject": src, "provenance": phantom.provenance},
         "software": {"phantomgen": __version__},
     }
-    write_phantom(SurfacePhantom((outer,), labels, {"template": name, **phantom.provenance}), out)
-    atomic_save_npy(out / "correspondence.npy", np.asarray(corr, dtype=np.float64))
-    atomic_write_json(out / "template.json", metadata)
+    # one folder, written atomically: a failed add leaves the library as it was
+    corr_npy = io.BytesIO()
+    np.save(corr_npy, np.asarray(corr, dtype=np.float64), allow_pickle=False)
+    write_phantom(
+        SurfacePhantom((outer,), labels, {"template": name, **phantom.provenance}),
+        out,
+        extra={"correspondence.npy": corr_npy.getvalue(), "template.json": metadata},
+    )
     _write_index(folder)
     return Template(name, out, metadata, corr)
 

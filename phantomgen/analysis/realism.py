@@ -887,10 +887,13 @@ def analyze_file(path, pixel_mm: float | None = None, out_dir=None, **kwargs) ->
     res = analyze(img, mm, **kwargs)
     doc = {"image": str(path), "pixel_mm_source": source, **res.to_dict()}
     if out_dir is not None:
+        from phantomgen.core.atomic import atomic_folder
+
         out = Path(out_dir)
-        png = plot_analysis(res, out / "analysis.png", image=img)
-        doc["outputs"] = {"json": str(out / "analysis.json"), "png": str(png)}
-        atomic_write_json(out / "analysis.json", doc)
+        doc["outputs"] = {"json": str(out / "analysis.json"), "png": str(out / "analysis.png")}
+        with atomic_folder(out) as tmp:  # the figure and its record land together
+            plot_analysis(res, tmp / "analysis.png", image=img)
+            atomic_write_json(tmp / "analysis.json", doc)
     return doc
 
 

@@ -1297,22 +1297,28 @@ def plot_force_thickness(record: dict, path: str | Path) -> None:
     tmp.replace(path)
 
 
-def write_fe_compression(result: FECompressionResult, folder: str | Path) -> Path:
-    """Write a compressed phantom folder with the FE artefacts beside it.
+def write_fe_compression(
+    result: FECompressionResult, folder: str | Path, extra: dict[str, bytes] | None = None
+) -> Path:
+    """Write a compressed phantom folder with the FE artefacts beside it, atomically.
 
     ``phantom.json`` + PLYs (the compressed surfaces), ``compression.json`` (the record),
     ``fe_mesh.vtu`` (the deformed tet mesh with material id, tissue fractions, J, pressure
-    and stress), ``force_thickness.png``.
+    and stress), ``force_thickness.png``, and ``extra`` files; built in a temporary
+    sibling folder and renamed into place, so a failed write leaves the old folder.
     """
-    from phantomgen.core.atomic import atomic_write_json
-    from phantomgen.core.folder import write_phantom
+    from phantomgen.core.atomic import atomic_folder
+    from phantomgen.core.folder import phantom_files, write_files
 
     out = Path(folder)
-    write_phantom(result.phantom, out)
-    frac = {f"fraction_{t}": result.tissue_fractions[:, i] for i, t in enumerate(BASE_TISSUES)}
-    fem.write_vtu(
-        out / "fe_mesh.vtu", result.mesh, result.result, deformed=True, extra_cell_data=frac
-    )
-    plot_force_thickness(result.record, out / "force_thickness.png")
-    atomic_write_json(out / "compression.json", result.record)
+    with atomic_folder(out) as tmp:
+        write_files(tmp, phantom_files(result.phantom))
+        frac = {
+            f"fraction_{t}": result.tissue_fractions[:, i] for i, t in enumerate(BASE_TISSUES)
+        }
+        fem.write_vtu(
+            tmp / "fe_mesh.vtu", result.mesh, result.result, deformed=True, extra_cell_data=frac
+        )
+        plot_force_thickness(result.record, tmp / "force_thickness.png")
+        write_files(tmp, {"compression.json": result.record, **(extra or {})})
     return out

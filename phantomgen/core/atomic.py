@@ -5,9 +5,13 @@ from __future__ import annotations
 import json
 import os
 import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
+
+from phantomgen.core.errors import PhantomgenError
 
 
 def _umask() -> int:
@@ -81,3 +85,186 @@ def npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
             info.compress_type = zipfile.ZIP_DEFLATED
             zf.writestr(info, member.getvalue(), compresslevel=6)
     return buf.getvalue()
+
+
+# --------------------------------------------------------------------------- folders
+
+
+class OutputError(PhantomgenError):
+    """An output path that cannot be written (a file where a folder goes, read-only, busy)."""
+
+
+#: Written first into a ``run`` folder, whose stage folders it holds.
+RUN_MARKER = ".phantomgen-run"
+
+#: Files that mark a folder as phantomgen output, which an overwrite may replace.
+OUTPUT_MARKERS = (
+    RUN_MARKER,
+    "phantom.json",
+    "run.json",
+    "image.json",
+    "template.json",
+    "segmentation.json",
+    "comparison.json",
+    "library.json",
+    "analysis.json",
+)
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # alive, another user's
+        return True
+    return True
+
+
+def _remove_stale_siblings(final: Path) -> None:
+    """Remove ``.NAME.tmp-PID-*`` / ``.NAME.old-PID-*`` left by a killed writer."""
+    import shutil
+
+    if not final.parent.is_dir():
+        return
+    for kind in ("tmp", "old"):
+        for p in final.parent.glob(f".{final.name}.{kind}-*"):
+            try:
+                pid = int(p.name.rsplit(f".{kind}-", 1)[1].split("-")[0])
+            except (IndexError, ValueError):
+                continue
+            if pid != os.getpid() and not _pid_alive(pid):
+                shutil.rmtree(p, ignore_errors=True)
+
+
+def check_output_folder(path: str | Path) -> Path:
+    """Refuse, before any work, a folder output that could not be written or replaced.
+
+    An existing ``path`` must be a folder that is empty or phantomgen output (holds one of
+    :data:`OUTPUT_MARKERS`): an overwrite replaces the whole folder, so a folder of other
+    files (a home directory, a data folder) is never replaced. The first existing ancestor
+    must be writable.
+
+    Raises
+    ------
+    OutputError
+    """
+    path = Path(path)
+    if path.exists() or path.is_symlink():
+        if not path.is_dir():
+            raise OutputError(f"--out {path}: is a file, not a folder; pick a folder path")
+        entries = [p.name for p in path.iterdir()]
+        if entries and not any(m in entries for m in OUTPUT_MARKERS):
+            raise OutputError(
+                f"--out {path}: exists and holds files that are not phantomgen output "
+                f"({', '.join(sorted(entries)[:3])}{', ...' if len(entries) > 3 else ''}); "
+                "an overwrite replaces the whole folder, so pick a new or empty folder"
+            )
+    _check_writable_parent(path)
+    return path
+
+
+def check_output_file(path: str | Path) -> Path:
+    """Refuse, before any work, a file output whose path is a folder or not writable."""
+    path = Path(path)
+    if path.is_dir():
+        raise OutputError(f"{path}: is a folder; give a file path")
+    _check_writable_parent(path)
+    return path
+
+
+def _check_writable_parent(path: Path) -> None:
+    parent = path.parent
+    while not parent.exists():
+        if parent == parent.parent:
+            break
+        parent = parent.parent
+    if not parent.is_dir():
+        raise OutputError(f"{path}: {parent} is a file, so nothing can be created under it")
+    try:  # a real probe: permission bits say nothing on a read-only mount or for root
+        os.rmdir(tempfile.mkdtemp(dir=parent, prefix=".phantomgen-probe-"))
+    except OSError as exc:
+        raise OutputError(
+            f"{path}: cannot write in {parent} ({exc.strerror}); pick another output location"
+        ) from None
+
+
+@contextmanager
+def atomic_folder(final: str | Path) -> Iterator[Path]:
+    """Build a folder in a temporary sibling and rename it into place on success.
+
+    Yields the temporary folder. On success an existing ``final`` (which
+    :func:`check_output_folder` must accept) is replaced; on any error or interruption the
+    temporary folder is removed and ``final`` is untouched. A writer killed outright
+    (SIGKILL) leaves only a hidden ``.NAME.tmp-PID-*`` sibling, removed by the next
+    writer; ``final`` holds either the old or the new complete folder, or (killed between
+    the two renames) nothing, with the old one in ``.NAME.old-PID-*``.
+    """
+    import shutil
+
+    final = Path(final)
+    check_output_folder(final)
+    final.parent.mkdir(parents=True, exist_ok=True)
+    _remove_stale_siblings(final)
+    tmp = Path(tempfile.mkdtemp(dir=final.parent, prefix=f".{final.name}.tmp-{os.getpid()}-"))
+    try:
+        yield tmp
+        os.chmod(tmp, 0o777 & ~_umask())
+        old = None
+        if final.exists():
+            old = final.parent / f".{final.name}.old-{os.getpid()}-{tmp.name.rsplit('-', 1)[1]}"
+            os.replace(final, old)
+        os.replace(tmp, final)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+
+
+@contextmanager
+def output_lock(path: str | Path) -> Iterator[Path]:
+    """Hold an exclusive lock on an output path for the whole command.
+
+    The lock is a ``.NAME.lock`` file beside ``path`` locked with ``flock``, so it is
+    released when the process ends in any way (a SIGKILL leaves no stale lock). A second
+    process asking for the same output is refused at once.
+
+    Raises
+    ------
+    OutputError
+        Another process holds the lock.
+    """
+    import fcntl
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    lock = path.parent / f".{path.name}.lock"
+    while True:
+        fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o666 & ~_umask())
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            try:
+                holder = os.read(fd, 32).decode("ascii", "replace").strip() or "?"
+            finally:
+                os.close(fd)
+            raise OutputError(
+                f"{path}: another phantomgen process (pid {holder}) is writing this output; "
+                "wait for it or pick another --out"
+            ) from None
+        # the file may have been removed by the previous holder after we opened it
+        try:
+            same = os.fstat(fd).st_ino == os.stat(lock).st_ino
+        except FileNotFoundError:
+            same = False
+        if same:
+            break
+        os.close(fd)
+    try:
+        os.ftruncate(fd, 0)
+        os.write(fd, str(os.getpid()).encode("ascii"))
+        yield path
+    finally:
+        Path(lock).unlink(missing_ok=True)
+        os.close(fd)

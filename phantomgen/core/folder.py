@@ -19,11 +19,12 @@ is why the two are apart: no import cycle).
 from __future__ import annotations
 
 import json
+from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
 
-from phantomgen.core.atomic import atomic_write_bytes, atomic_write_json
+from phantomgen.core.atomic import atomic_folder, json_dumps
 from phantomgen.core.phantom import (
     FORMAT_NAME,
     FORMAT_VERSION,
@@ -82,6 +83,21 @@ def read_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     f = np.asarray(mesh.faces, dtype=np.int64)
     if len(f) == 0:
         raise PhantomFormatError(f"{path}: mesh has no triangles")
+    if v.ndim != 2 or v.shape[1] != 3 or f.ndim != 2 or f.shape[1] != 3:
+        raise PhantomFormatError(
+            f"{path}: expected (n, 3) vertices and (m, 3) triangles, got {v.shape} and {f.shape}"
+        )
+    bad = np.flatnonzero(~np.isfinite(v).all(axis=1))
+    if bad.size:
+        raise PhantomFormatError(
+            f"{path}: {bad.size} vertices are NaN or infinite (first: vertex {bad[0]})"
+        )
+    out_of_range = np.flatnonzero(((f < 0) | (f >= len(v))).any(axis=1))
+    if out_of_range.size:
+        k = out_of_range[0]
+        raise PhantomFormatError(
+            f"{path}: face {k} refers to vertex {f[k].tolist()} but the mesh has {len(v)} vertices"
+        )
     return v, f
 
 
@@ -120,22 +136,21 @@ def nrrd_bytes(volume: LabelVolume) -> bytes:
 # --------------------------------------------------------------------------- folder I/O
 
 
-def write_phantom(phantom: SurfacePhantom, folder: str | Path) -> Path:
-    """Write a phantom folder; each file is written atomically, ``phantom.json`` last.
+def phantom_files(phantom: SurfacePhantom) -> dict[str, bytes]:
+    """The files of a phantom folder, name -> contents, ``phantom.json`` last.
 
-    Returns the path of ``phantom.json``.
+    Pure: the same phantom gives the same bytes.
     """
-    folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
+    files: dict[str, bytes] = {}
     entries = []
     for s in phantom.surfaces:
         fname = f"{s.name}.ply"
-        atomic_write_bytes(folder / fname, ply_bytes(s.vertices, s.faces, f"phantomgen {s.name}"))
+        files[fname] = ply_bytes(s.vertices, s.faces, f"phantomgen {s.name}")
         entries.append({"name": s.name, "file": fname, "material": s.material, "parent": s.parent})
     label_entry = None
     if phantom.label_volume is not None:
         lv = phantom.label_volume
-        atomic_write_bytes(folder / "labels.nrrd", nrrd_bytes(lv))
+        files["labels.nrrd"] = nrrd_bytes(lv)
         label_entry = {
             "file": "labels.nrrd",
             "labels": {str(k): v for k, v in sorted(lv.label_names.items())},
@@ -153,8 +168,46 @@ def write_phantom(phantom: SurfacePhantom, folder: str | Path) -> Path:
         "compression": None if phantom.compression is None else phantom.compression.to_dict(),
         "provenance": phantom.provenance,
     }
-    atomic_write_json(folder / "phantom.json", doc)
+    files["phantom.json"] = json_dumps(doc).encode("utf-8")
+    return files
+
+
+def write_phantom(
+    phantom: SurfacePhantom,
+    folder: str | Path,
+    extra: Mapping[str, bytes | dict] | None = None,
+) -> Path:
+    """Write a phantom folder atomically: built in a temporary sibling, then renamed.
+
+    An interrupted or failed write leaves the old folder (or none), never a mix of old
+    and new files. An existing ``folder`` is replaced as a whole, so it must be empty or
+    phantomgen output (:func:`~phantomgen.core.atomic.check_output_folder`).
+
+    Parameters
+    ----------
+    phantom : SurfacePhantom
+    folder : path
+    extra : mapping name -> bytes or JSON document, optional
+        More files of the same folder (a stage record, a digest), written with it.
+
+    Returns
+    -------
+    Path
+        The path of ``phantom.json``.
+    """
+    folder = Path(folder)
+    with atomic_folder(folder) as tmp:
+        write_files(tmp, {**phantom_files(phantom), **(extra or {})})
     return folder / "phantom.json"
+
+
+def write_files(folder: Path, files: Mapping[str, bytes | dict]) -> None:
+    """Write ``files`` (name -> bytes or a JSON document) into an existing folder, in order."""
+    for name, content in files.items():
+        path = folder / name
+        path.parent.mkdir(parents=True, exist_ok=True)
+        data = content if isinstance(content, bytes) else json_dumps(content).encode("utf-8")
+        path.write_bytes(data)
 
 
 def read_phantom(path: str | Path, validate: bool = True) -> SurfacePhantom:
@@ -175,14 +228,22 @@ def read_phantom(path: str | Path, validate: bool = True) -> SurfacePhantom:
     if not meta.is_file():
         raise PhantomFormatError(f"{meta}: not found (expected a phantom folder with phantom.json)")
     try:
-        doc = json.loads(meta.read_text())
-    except json.JSONDecodeError as exc:
+        doc = json.loads(meta.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise PhantomFormatError(f"{meta}: not valid JSON ({exc})") from exc
+    if not isinstance(doc, dict):
+        raise PhantomFormatError(
+            f"{meta}: must be a JSON object with 'format', 'surfaces', ...; got a "
+            f"{type(doc).__name__}"
+        )
     if doc.get("format") != FORMAT_NAME:
         raise PhantomFormatError(
             f"{meta}: 'format' is {doc.get('format')!r}, expected {FORMAT_NAME!r}"
         )
-    if int(doc.get("format_version", -1)) > FORMAT_VERSION:
+    version = doc.get("format_version", -1)
+    if not isinstance(version, int) or isinstance(version, bool):
+        raise PhantomFormatError(f"{meta}: 'format_version' must be an integer, got {version!r}")
+    if version > FORMAT_VERSION:
         raise PhantomFormatError(
             f"{meta}: format_version {doc.get('format_version')} is newer than this phantomgen "
             f"understands ({FORMAT_VERSION}); upgrade phantomgen"
@@ -191,12 +252,29 @@ def read_phantom(path: str | Path, validate: bool = True) -> SurfacePhantom:
         raise PhantomFormatError(
             f"{meta}: units {doc.get('units')!r}; phantomgen phantoms are in mm"
         )
+    listed = doc.get("surfaces", [])
+    if not isinstance(listed, list):
+        raise PhantomFormatError(
+            f"{meta}: 'surfaces' must be a list of {{name, file, material, parent}} entries, "
+            f"got {type(listed).__name__} {listed!r:.40}"
+        )
     surfaces = []
-    for k, e in enumerate(doc.get("surfaces", [])):
+    for k, e in enumerate(listed):
+        if not isinstance(e, dict):
+            raise PhantomFormatError(f"{meta}: surfaces[{k}] must be an object, got {e!r:.40}")
         try:
             name, fname, material = e["name"], e["file"], e["material"]
-        except (KeyError, TypeError) as exc:
+        except KeyError as exc:
             raise PhantomFormatError(f"{meta}: surfaces[{k}] lacks {exc}") from exc
+        if not all(isinstance(x, str) and x for x in (name, fname, material)):
+            raise PhantomFormatError(
+                f"{meta}: surfaces[{k}] name, file and material must be non-empty strings"
+            )
+        mesh_path = (folder / fname).resolve()
+        if folder.resolve() not in mesh_path.parents:
+            raise PhantomFormatError(
+                f"{meta}: surfaces[{k}] file {fname!r} is outside the phantom folder"
+            )
         v, f = read_mesh(folder / fname)
         try:
             surfaces.append(Surface(name, v, f, material, e.get("parent")))
@@ -207,11 +285,19 @@ def read_phantom(path: str | Path, validate: bool = True) -> SurfacePhantom:
     label_volume = None
     le = doc.get("label_volume")
     if le:
+        if not isinstance(le, dict) or not isinstance(le.get("file"), str):
+            raise PhantomFormatError(
+                f"{meta}: 'label_volume' must be an object with 'file', 'spacing_mm_zyx' and "
+                "'origin_mm_zyx' (or null)"
+            )
         label_volume = _read_labels(folder / le["file"], le)
+    provenance = doc.get("provenance", {})
+    if not isinstance(provenance, dict):
+        raise PhantomFormatError(f"{meta}: 'provenance' must be an object")
     try:
         state = doc.get("compression")
         state = None if state is None else CompressionState.from_dict(state)
-        phantom = SurfacePhantom(tuple(surfaces), label_volume, doc.get("provenance", {}), state)
+        phantom = SurfacePhantom(tuple(surfaces), label_volume, provenance, state)
     except PhantomFormatError as exc:
         raise PhantomFormatError(f"{meta}: {exc}") from exc
     if validate:
@@ -232,10 +318,37 @@ def _read_labels(path: Path, entry: dict) -> LabelVolume:
         raise PhantomFormatError(f"{path}: cannot read label volume ({exc})") from exc
     if data.ndim != 3:
         raise PhantomFormatError(f"{path}: label volume must be 3D, got {data.ndim}D")
-    names = {int(k): v for k, v in entry.get("labels", {}).items()} or dict(SEED_LABELS)
-    return LabelVolume(
-        np.ascontiguousarray(data.transpose(2, 1, 0)),
-        tuple(entry["spacing_mm_zyx"]),
-        tuple(entry["origin_mm_zyx"]),
-        names,
-    )
+    geometry = {}
+    for key in ("spacing_mm_zyx", "origin_mm_zyx"):
+        value = entry.get(key)
+        try:
+            value = tuple(float(x) for x in value)
+        except (TypeError, ValueError):
+            value = ()
+        if len(value) != 3 or not np.all(np.isfinite(value)):
+            raise PhantomFormatError(
+                f"{path}: phantom.json's label_volume needs {key!r} as three numbers in mm "
+                f"(z, y, x), got {entry.get(key)!r}"
+            )
+        geometry[key] = value
+    if min(geometry["spacing_mm_zyx"]) <= 0:
+        raise PhantomFormatError(
+            f"{path}: label spacing {geometry['spacing_mm_zyx']} mm must be positive"
+        )
+    if not np.issubdtype(data.dtype, np.integer):
+        raise PhantomFormatError(f"{path}: labels must be integers, got {data.dtype}")
+    try:
+        names = {int(k): str(v) for k, v in entry.get("labels", {}).items()}
+    except (AttributeError, TypeError, ValueError) as exc:
+        raise PhantomFormatError(
+            f"{path}: label_volume 'labels' must map integer labels to names ({exc})"
+        ) from exc
+    try:
+        return LabelVolume(
+            np.ascontiguousarray(data.transpose(2, 1, 0)),
+            geometry["spacing_mm_zyx"],
+            geometry["origin_mm_zyx"],
+            names or dict(SEED_LABELS),
+        )
+    except PhantomFormatError as exc:
+        raise PhantomFormatError(f"{path}: {exc}") from exc

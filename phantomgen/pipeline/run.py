@@ -21,7 +21,14 @@ import numpy as np
 
 from phantomgen.compress.fe import FEOptions, compress_fe, write_fe_compression
 from phantomgen.compress.simple import compress_simple
-from phantomgen.core.atomic import atomic_write_bytes, atomic_write_json, json_dumps, npz_bytes
+from phantomgen.core.atomic import (
+    RUN_MARKER,
+    atomic_write_bytes,
+    atomic_write_json,
+    check_output_folder,
+    json_dumps,
+    npz_bytes,
+)
 from phantomgen.core.errors import PhantomgenError
 from phantomgen.core.folder import read_phantom, write_phantom
 from phantomgen.core.geometry import View
@@ -185,7 +192,12 @@ def run(
     digest recorded beside it, written last) is not redone.
     """
     out = Path(out_dir)
+    check_output_folder(out)
     out.mkdir(parents=True, exist_ok=True)
+    if not (out / RUN_MARKER).is_file():  # marks the folder as one a rerun may replace
+        atomic_write_bytes(out / RUN_MARKER, b"phantomgen run folder\n")
+    # run.json marks a finished run: it goes first, so an interrupted rerun never reads as done
+    (out / "run.json").unlink(missing_ok=True)
     report = progress or (lambda stage, done, total: None)
     timings: dict[str, float] = {}
     params = {"subject": subject_record, **config.to_dict()}
@@ -197,8 +209,7 @@ def run(
     if phantom is None:
         report("subject", 0, 1)
         phantom = subject()
-        write_phantom(phantom, out / "subject")
-        atomic_write_bytes(out / "subject" / ".digest", subject_digest.encode())
+        write_phantom(phantom, out / "subject", extra={".digest": subject_digest.encode()})
     report("subject", 1, 1)
     timings["subject_s"] = time.perf_counter() - t0
 
@@ -211,18 +222,15 @@ def run(
     compressed = _reuse(comp_dir, comp_digest)
     if compressed is None:
         report(f"{config.compression} compression", 0, 1)
-        # a stale stage's files must not sit beside the new ones (another model's FE mesh)
-        for name in (".digest", "fe_mesh.vtu", "force_thickness.png", "compression.json"):
-            (comp_dir / name).unlink(missing_ok=True)
+        # the stage folder is replaced whole: no stale file of another model stays beside it
+        stamp = {".digest": comp_digest.encode()}
         if config.compression == "fe":
             result = compress_fe(phantom, config.fe_options(), progress=fe_progress)
-            write_fe_compression(result, comp_dir)
+            write_fe_compression(result, comp_dir, extra=stamp)
             compressed = result.phantom
         else:
             compressed, comp_record = compress_simple(phantom, config.thickness_mm, config.view)
-            write_phantom(compressed, comp_dir)
-            atomic_write_json(comp_dir / "compression.json", comp_record)
-        atomic_write_bytes(comp_dir / ".digest", comp_digest.encode())
+            write_phantom(compressed, comp_dir, extra={"compression.json": comp_record, **stamp})
     comp_record = json.loads((comp_dir / "compression.json").read_text(encoding="utf-8"))
     report(f"{config.compression} compression", 1, 1)
     timings["compression_s"] = time.perf_counter() - t0
@@ -356,6 +364,8 @@ def _image(folder, compressed, system, mode, seed, stamp, lengths_of, report) ->
             old = {}
         record = old if old.get("digest") == stamp else None
     if record is None:
+        # the record marks this mode's images complete: removed before they are rewritten
+        meta_path.unlink(missing_ok=True)
         views, record = simulate(
             compressed,
             system,

@@ -249,7 +249,6 @@ def segment_file(
     dict
         The ``segmentation.json`` record.
     """
-    from phantomgen.core.atomic import atomic_write_json
     from phantomgen.core.folder import write_phantom
     from phantomgen.subject.ctvolume import read_ct
 
@@ -275,9 +274,6 @@ def segment_file(
     rec["ct_metadata"] = {k: ct.metadata[k] for k in ("source", "seed") if k in ct.metadata}
     if truth is not None and not isinstance(truth, LabelVolume):
         rec["truth"] = str(truth)
-    if res.phantom is not None:
-        write_phantom(res.phantom, out)
-    else:
-        write_phantom(SurfacePhantom((), res.labels, _provenance(rec)), out)
-    atomic_write_json(out / "segmentation.json", rec)
+    phantom = res.phantom or SurfacePhantom((), res.labels, _provenance(rec))
+    write_phantom(phantom, out, extra={"segmentation.json": rec})
     return rec
