@@ -419,7 +419,13 @@ def cmd_analyze(args) -> int:
 
 def cmd_ct(args) -> int:
     from phantomgen.subject.ctsim import simulate_ct_file
+    from phantomgen.subject.ctvolume import WRITE_SUFFIXES, volume_suffix
 
+    if volume_suffix(Path(args.out)) not in WRITE_SUFFIXES:  # found now, not after the simulation
+        raise UsageError(
+            f"--out {args.out}: a CT volume is written as {', '.join(WRITE_SUFFIXES)}; "
+            "give one of those suffixes"
+        )
     path = simulate_ct_file(args.subject, args.out, seed=args.seed)
     print(f"wrote {path}")
     return 0

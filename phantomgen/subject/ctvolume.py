@@ -142,7 +142,8 @@ def _sitk():
     return sitk
 
 
-def _suffix(path: Path) -> str:
+def volume_suffix(path: Path) -> str:
+    """The format suffix of a volume file, lower case (``.nii.gz`` counts as one)."""
     name = path.name.lower()
     return ".nii.gz" if name.endswith(".nii.gz") else path.suffix.lower()
 
@@ -237,7 +238,7 @@ def read_ct(path: str | Path, *, series_id: str | None = None) -> CTVolume:
         )
     if path.is_dir():
         return _read_dicom_series(path, series_id)
-    suffix = _suffix(path)
+    suffix = volume_suffix(path)
     if suffix in READ_SUFFIXES:
         sitk = _sitk()
         try:
@@ -415,7 +416,7 @@ def write_ct(volume: CTVolume, path: str | Path) -> Path:
     """
     sitk = _sitk()
     path = Path(path)
-    suffix = _suffix(path)
+    suffix = volume_suffix(path)
     if suffix not in WRITE_SUFFIXES:
         raise CTFormatError(
             f"{path}: cannot write {suffix or '(no suffix)'!r}; write_ct writes "
