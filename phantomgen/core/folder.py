@@ -73,16 +73,23 @@ def read_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     import trimesh
 
     path = Path(path)
+    if path.is_dir():
+        raise PhantomFormatError(f"{path}: is a folder, not a mesh file")
     if not path.is_file():
         raise PhantomFormatError(f"{path}: mesh file not found")
     try:
         mesh = trimesh.load(path, process=False, force="mesh")
     except Exception as exc:  # trimesh raises many types for corrupt files
-        raise PhantomFormatError(f"{path}: cannot read mesh ({exc})") from exc
+        raise PhantomFormatError(
+            f"{path}: cannot read a {path.suffix or 'suffix-less'} mesh ({type(exc).__name__}: "
+            f"{exc}); is the file complete and in the format its suffix says?"
+        ) from exc
     v = np.asarray(mesh.vertices, dtype=np.float64)
     f = np.asarray(mesh.faces, dtype=np.int64)
     if len(f) == 0:
-        raise PhantomFormatError(f"{path}: mesh has no triangles")
+        raise PhantomFormatError(
+            f"{path}: no triangles read (an empty, truncated or non-mesh file?)"
+        )
     if v.ndim != 2 or v.shape[1] != 3 or f.ndim != 2 or f.shape[1] != 3:
         raise PhantomFormatError(
             f"{path}: expected (n, 3) vertices and (m, 3) triangles, got {v.shape} and {f.shape}"

@@ -9,6 +9,8 @@ its centre at ``detector_origin_mm + c * pixel_mm[0] * u_axis + r * pixel_mm[1] 
 from __future__ import annotations
 
 import json
+import math
+import numbers
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -21,7 +23,142 @@ class GeometryError(PhantomgenError):
     """A view description is impossible (zero pixel size, non-unit axes ...)."""
 
 
+class FieldError(GeometryError):
+    """A field of a geometry or system description with a value of the wrong type or range.
+
+    ``key``, ``expected`` and ``value`` are kept so that a reader of a file (a system TOML)
+    can name the file and the table the key came from.
+    """
+
+    def __init__(self, owner: str, key: str, expected: str, value):
+        self.owner, self.key, self.expected, self.value = owner, key, expected, value
+        super().__init__(f"{owner}: {key} must be {expected}, got {describe_value(value)}")
+
+
+def describe_value(value) -> str:
+    """``repr`` of a value with its type when that is not obvious (``'640' (a string)``)."""
+    kinds = {str: "a string", bool: "a boolean", list: "an array", dict: "a table", type(None): ""}
+    kind = kinds.get(type(value))
+    return f"{value!r} ({kind})" if kind else repr(value)
+
+
+def is_real(value) -> bool:
+    """A real number that is not a bool (``True`` is not a length)."""
+    return isinstance(value, numbers.Real) and not isinstance(value, bool)
+
+
+def check_real(owner, key, value, lo=None, hi=None, *, lo_open=False, unit="") -> float:
+    """``float(value)`` if it is a finite real number within [lo, hi] (or (lo, hi]), else
+    :class:`FieldError` naming the key, the range and the unit."""
+    if lo is None and hi is None:
+        rng = ""
+    elif hi is None:
+        rng = f" {'>' if lo_open else '>='} {lo:g}"
+    elif lo is None:
+        rng = f" <= {hi:g}"
+    else:
+        rng = f" in {'(' if lo_open else '['}{lo:g}, {hi:g}]"
+    expected = f"a finite number{rng}{' ' + unit if unit else ''}"
+    if not is_real(value) or not math.isfinite(value):
+        raise FieldError(owner, key, expected, value)
+    v = float(value)
+    if (lo is not None and (v < lo or (lo_open and v == lo))) or (hi is not None and v > hi):
+        raise FieldError(owner, key, expected, value)
+    return v
+
+
+def check_int(owner, key, value, lo, hi) -> int:
+    """``int(value)`` if it is an integer (not a bool, not 2.5) within [lo, hi]."""
+    if not isinstance(value, numbers.Integral) or isinstance(value, bool) or not lo <= value <= hi:
+        raise FieldError(owner, key, f"an integer in [{lo}, {hi}]", value)
+    return int(value)
+
+
+#: Detector pitch accepted, mm.  Mammography and DBT detectors have 50–140 µm pixels, a
+#: binned DBT sweep (``phantomgen run --dbt-binning``) a few hundred µm, a quick test
+#: geometry 1 mm; below 10 µm the field of view needs billions of pixels, above 5 mm the
+#: image no longer resolves a breast.
+PIXEL_MM_RANGE = (0.01, 5.0)
+
+#: Largest estimated working memory of one detector computation (``simulate``, or
+#: ``path_lengths`` of one view), GiB.  The largest shipped preset case, a Siemens DBT sweep
+#: at its native 85 µm pitch over a full 24 × 30 cm field (25 views of 5808 × 3525 pixels),
+#: estimates 12.6 GiB; a typical 50 mm breast 0.7–3 GiB.  Beyond this a request is a unit
+#: mistake (a µm pitch given in mm, a phantom in µm) rather than an image to make.
+MAX_DETECTOR_GIB = 32.0
+
+
+def check_pixel_mm(owner: str, key: str, value) -> float:
+    """The pitch as a float if it lies in :data:`PIXEL_MM_RANGE` (mm), else :class:`FieldError`."""
+    lo, hi = PIXEL_MM_RANGE
+    return check_real(owner, key, value, lo, hi, unit="mm (10 µm to 5 mm)")
+
+
+def detector_gib(shape, bytes_per_pixel: float, n_arrays: int = 1) -> float:
+    """Memory of ``n_arrays`` detector images of ``shape`` at ``bytes_per_pixel``, GiB."""
+    rows, cols = shape
+    return float(rows) * float(cols) * float(bytes_per_pixel) * n_arrays / 2**30
+
+
+def check_detector_memory(
+    what: str, shape, pixel_mm, bytes_per_pixel: float, *, max_gib: float = MAX_DETECTOR_GIB
+) -> float:
+    """Refuse a detector whose arrays would need more than ``max_gib`` GiB (before allocating).
+
+    Parameters
+    ----------
+    what : str
+        What is computed, for the message (``"path_lengths"``, ``"the DBT sweep"``).
+    shape : (rows, cols)
+    pixel_mm : (2,) float
+        Pitch, mm (named in the message with the field of view it gives).
+    bytes_per_pixel : float
+        Bytes held per detector pixel at the peak, all arrays together.
+
+    Returns
+    -------
+    float
+        The estimate, GiB.
+    """
+    gib = detector_gib(shape, bytes_per_pixel)
+    if gib > max_gib:
+        rows, cols = shape
+        pu, pv = pixel_mm
+        raise GeometryError(
+            f"{what}: a {rows} × {cols} pixel detector ({pu:g} × {pv:g} mm pixels, "
+            f"{cols * pu:.6g} × {rows * pv:.6g} mm) would need about {gib:.3g} GiB "
+            f"({bytes_per_pixel:.0f} bytes per pixel), over the {max_gib:g} GiB limit; use a "
+            "coarser pixel, a smaller detector shape, or check the units (mm) of the geometry "
+            "and of the mesh"
+        )
+    return gib
+
+
 _KEYS = ("source_mm", "detector_origin_mm", "u_axis", "v_axis", "pixel_mm", "shape")
+#: Largest detector side accepted by :class:`View`, pixels (the memory check comes later).
+_MAX_SIDE = 2**31 - 1
+
+
+def _shape_pair(shape):
+    """(rows, cols) as two Python ints, or None when ``shape`` is not two positive integers."""
+    try:
+        items = list(np.asarray(shape, dtype=object).ravel())
+    except (TypeError, ValueError):
+        return None
+    out = []
+    for x in items:
+        if isinstance(x, bool) or not is_real(x):
+            return None
+        if isinstance(x, numbers.Integral):
+            n = int(x)
+        elif math.isfinite(x) and float(x).is_integer():
+            n = int(x)
+        else:
+            return None
+        if not 1 <= n <= _MAX_SIDE:
+            return None
+        out.append(n)
+    return tuple(out) if len(out) == 2 else None
 
 
 @dataclass(frozen=True)
@@ -51,7 +188,13 @@ class View:
 
     def __post_init__(self):
         def vec(name, n):
-            a = np.asarray(getattr(self, name), dtype=np.float64).ravel()
+            value = getattr(self, name)
+            try:
+                if isinstance(value, (str, bytes)):
+                    raise TypeError(name)
+                a = np.asarray(value, dtype=np.float64).ravel()
+            except (TypeError, ValueError, OverflowError):
+                a = np.full(n + 1, np.nan)  # fails the test below with the same message
             if a.shape != (n,) or not np.all(np.isfinite(a)):
                 raise GeometryError(
                     f"{name} must be {n} finite numbers, got {getattr(self, name)!r}"
@@ -63,12 +206,13 @@ class View:
         object.__setattr__(self, "pixel_mm", vec("pixel_mm", 2))
         if min(self.pixel_mm) <= 0:
             raise GeometryError(f"pixel_mm must be positive (mm), got {self.pixel_mm}")
-        shp = np.asarray(self.shape).ravel()
-        if shp.shape != (2,) or np.any(shp != np.round(shp)) or np.any(shp < 1):
+        shp = _shape_pair(self.shape)
+        if shp is None:
             raise GeometryError(
-                f"shape must be two positive integers (rows, cols), got {self.shape!r}"
+                f"shape must be two positive integers (rows, cols) up to {_MAX_SIDE}, "
+                f"got {self.shape!r}"
             )
-        object.__setattr__(self, "shape", (int(shp[0]), int(shp[1])))
+        object.__setattr__(self, "shape", shp)
         u, v = np.array(self.u_axis), np.array(self.v_axis)
         for name, a in (("u_axis", u), ("v_axis", v)):
             if abs(np.linalg.norm(a) - 1) > 1e-6:
@@ -104,6 +248,10 @@ class View:
 
     @classmethod
     def from_dict(cls, doc: dict) -> View:
+        if not isinstance(doc, dict):
+            raise GeometryError(
+                f"a view must be a JSON object with keys {list(_KEYS)}, got {type(doc).__name__}"
+            )
         missing = [k for k in _KEYS if k not in doc]
         if missing:
             raise GeometryError(f"view lacks {missing}; needs {list(_KEYS)}")
@@ -117,7 +265,13 @@ def read_view(path: str | Path) -> View:
         doc = json.loads(path.read_text())
     except FileNotFoundError as exc:
         raise GeometryError(f"{path}: geometry file not found") from exc
-    except json.JSONDecodeError as exc:
+    except IsADirectoryError as exc:
+        raise GeometryError(f"{path}: is a directory; give the VIEW.json file") from exc
+    except OSError as exc:
+        raise GeometryError(f"{path}: cannot read the geometry file ({exc.strerror})") from exc
+    except UnicodeDecodeError as exc:
+        raise GeometryError(f"{path}: not a text (UTF-8 JSON) file ({exc.reason})") from exc
+    except (json.JSONDecodeError, RecursionError) as exc:
         raise GeometryError(f"{path}: not valid JSON ({exc})") from exc
     try:
         return View.from_dict(doc)
@@ -163,6 +317,40 @@ class SystemGeometry:
     detector_rotates: bool = False
     breast_support_gap_mm: float = 20.0
 
+    def __post_init__(self):
+        owner = f"system geometry {self.name!r}"
+        if not isinstance(self.name, str) or not self.name:
+            raise FieldError("system geometry", "name", "a non-empty string", self.name)
+        # An SID of 0.1–10 m covers every mammography unit (650–700 mm) and bench set-up.
+        sid = check_real(
+            owner, "source_to_detector_mm", self.source_to_detector_mm, 100.0, 10000.0, unit="mm"
+        )
+        check_real(
+            owner,
+            "source_to_pivot_mm",
+            self.source_to_pivot_mm,
+            0.0,
+            sid,
+            lo_open=True,
+            unit="mm (the pivot lies between source and detector)",
+        )
+        check_pixel_mm(owner, "pixel_mm", self.pixel_mm)
+        # Clinical DBT sweeps span 15–50°; beyond 120° the source swings down to the
+        # detector's height.
+        check_real(owner, "arc_deg", self.arc_deg, 0.0, 120.0, unit="degrees (total sweep)")
+        # Clinical sweeps take 9–25 projections.
+        check_int(owner, "n_views", self.n_views, 1, 200)
+        if not isinstance(self.detector_rotates, (bool, np.bool_)):
+            raise FieldError(owner, "detector_rotates", "true or false", self.detector_rotates)
+        check_real(
+            owner,
+            "breast_support_gap_mm",
+            self.breast_support_gap_mm,
+            0.0,
+            sid / 2,
+            unit="mm (detector plane to breast support)",
+        )
+
     def angles_deg(self) -> np.ndarray:
         """(n_views,) source angles, degrees, symmetric about 0."""
         if self.n_views == 1:
@@ -201,8 +389,11 @@ def breast_views(
     -------
     list of View
     """
-    b = np.asarray(bounds_mm, dtype=np.float64)
-    if b.shape != (2, 3) or np.any(b[1] <= b[0]):
+    try:
+        b = np.asarray(bounds_mm, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise GeometryError(f"bounds_mm must be 2 × 3 numbers (mm), got {bounds_mm!r}") from exc
+    if b.shape != (2, 3) or not np.isfinite(b).all() or np.any(b[1] <= b[0]):
         raise GeometryError(f"bounds_mm must be [[min xyz], [max xyz]], got {b.tolist()}")
     angles = system.angles_deg() if angles_deg is None else np.atleast_1d(angles_deg)
     z_det = b[0, 2] - system.breast_support_gap_mm

@@ -20,6 +20,8 @@ Inputs are never modified.
 
 from __future__ import annotations
 
+import hashlib
+from collections import OrderedDict
 from itertools import chain
 from pathlib import Path
 
@@ -35,7 +37,10 @@ from phantomgen.core.phantom import PhantomFormatError, Surface, SurfacePhantom
 class MeshCheckError(PhantomgenError):
     """A mesh given to a check in a shape the check cannot read."""
 
+
 __all__ = [
+    "check_surface",
+    "mesh_arrays",
     "nesting_problems",
     "points_inside",
     "self_intersecting_pairs",
@@ -600,6 +605,155 @@ def surface_problems(vertices: np.ndarray, faces: np.ndarray) -> list[str]:
             "label volume"
         )
     return problems
+
+
+# --------------------------------------------------------------------------- before use
+
+
+def mesh_arrays(vertices, faces, what: str = "mesh") -> tuple[np.ndarray, np.ndarray]:
+    """Float64 (n, 3) vertices and int64 (m, 3) faces, or a :class:`MeshCheckError` naming why not.
+
+    The O(n + m) checks any computation on a mesh needs: numbers (face indices integers,
+    ``2.0`` accepted, ``2.5`` not), the shapes, at least one vertex and one face, finite
+    vertices, face indices within the vertex list.  Topology, orientation and
+    intersections: :func:`check_surface`.
+
+    Parameters
+    ----------
+    vertices : (n, 3) array_like of float
+    faces : (m, 3) array_like of int
+    what : str
+        What the mesh is, for the message (``"mesh"``, ``"surface 'breast'"``).
+    """
+    v = _numeric(vertices, "vertices", what)
+    f = _numeric(faces, "faces", what)
+    if v.ndim != 2 or v.shape[1] != 3:
+        raise MeshCheckError(f"{what}: vertices must be an (n, 3) array (mm), got shape {v.shape}")
+    if f.ndim != 2 or f.shape[1] != 3:
+        raise MeshCheckError(
+            f"{what}: faces must be an (m, 3) array of vertex indices (triangles), "
+            f"got shape {f.shape}"
+        )
+    if len(v) == 0 or len(f) == 0:
+        raise MeshCheckError(
+            f"{what}: the mesh is empty ({len(v)} vertices, {len(f)} faces); give a closed "
+            "triangle surface"
+        )
+    v = v.astype(np.float64, copy=False)
+    bad = np.flatnonzero(~np.isfinite(v).all(axis=1))
+    if len(bad):
+        k = bad[0]
+        kind = "NaN" if np.isnan(v[k]).any() else "infinite"
+        raise MeshCheckError(
+            f"{what}: vertex {k} is {kind}: {_fmt_point(v[k])} ({len(bad)} of {len(v)} "
+            "vertices are not finite); fix or remove them"
+        )
+    if f.dtype.kind == "f":
+        frac = np.flatnonzero(~(np.isfinite(f) & (f == np.round(f))).all(axis=1))
+        if len(frac):
+            k = frac[0]
+            raise MeshCheckError(
+                f"{what}: faces must be integer vertex indices; face {k} is {f[k].tolist()}"
+            )
+    elif f.dtype.kind not in "iu":
+        raise MeshCheckError(f"{what}: faces must be integer vertex indices, got dtype {f.dtype}")
+    if f.dtype.kind == "u" and f.size and f.max() > np.iinfo(np.int64).max:
+        k = int(np.flatnonzero((f > np.iinfo(np.int64).max).any(axis=1))[0])
+        raise MeshCheckError(
+            f"{what}: face {k} refers to vertex {int(f[k].max())} but the mesh has {len(v)} "
+            f"vertices (indices 0..{len(v) - 1})"
+        )
+    f = f.astype(np.int64, copy=False)
+    out = (f < 0) | (f >= len(v))
+    rows = np.flatnonzero(out.any(axis=1))
+    if len(rows):
+        k = rows[0]
+        i = int(f[k][out[k]][0])
+        raise MeshCheckError(
+            f"{what}: face {k} refers to vertex {i} but the mesh has {len(v)} vertices "
+            f"(indices 0..{len(v) - 1}; {len(rows)} of {len(f)} faces out of range); fix the "
+            "face list"
+        )
+    return v, f
+
+
+def _problems_welded_if_soup(v: np.ndarray, f: np.ndarray) -> list[str]:
+    """:func:`surface_problems`, of the mesh with coincident vertices merged if it is open
+    as given and has coincident vertices (a triangle soup read from STL)."""
+    src, dst, *_, count = _half_edges(f)
+    if count.min() >= 2:  # no boundary edge: check as given, as phantomgen validate does
+        return surface_problems(v, f)
+    used = np.unique(f)
+    uniq, inverse = np.unique(v[used], axis=0, return_inverse=True)
+    if len(uniq) == len(used):
+        return surface_problems(v, f)
+    remap = np.zeros(len(v), np.int64)
+    remap[used] = inverse.reshape(-1)
+    problems = surface_problems(uniq, remap[f])
+    if problems:
+        problems[0] = f"(with {len(used) - len(uniq)} coincident vertices merged) {problems[0]}"
+    return problems
+
+
+def _numeric(a, name, what) -> np.ndarray:
+    if a is None or isinstance(a, (str, bytes)):
+        raise MeshCheckError(f"{what}: {name} must be an array of numbers, got {a!r}")
+    try:
+        arr = np.asarray(a)
+    except (TypeError, ValueError) as exc:
+        raise MeshCheckError(
+            f"{what}: {name} must be a rectangular array of numbers ({exc})"
+        ) from exc
+    if arr.dtype.kind not in "iuf":
+        raise MeshCheckError(f"{what}: {name} must be an array of numbers, got dtype {arr.dtype}")
+    return arr
+
+
+#: Digests of meshes :func:`check_surface` has checked, and their problems (most recent last).
+_CHECKED: OrderedDict[bytes, tuple[str, ...]] = OrderedDict()
+_CHECKED_MAX = 256
+
+
+def _mesh_digest(v: np.ndarray, f: np.ndarray) -> bytes:
+    h = hashlib.blake2b(digest_size=20)
+    for a in (v, f):
+        h.update(repr(a.shape).encode())
+        h.update(np.ascontiguousarray(a).data)
+    return h.digest()
+
+
+def check_surface(vertices, faces, what: str = "mesh") -> tuple[np.ndarray, np.ndarray]:
+    """:func:`mesh_arrays`, then the checks of :func:`surface_problems`; or :class:`MeshCheckError`.
+
+    The same checks as ``phantomgen validate`` runs on each surface (closed, manifold,
+    consistently and outward oriented, no degenerate faces, not self-intersecting).  A
+    triangle soup (STL stores every triangle with its own three vertices) is checked with
+    exactly coincident vertices merged, when it has boundary edges as given.
+
+    Cheap enough to run before every projection because the result is remembered per mesh
+    content (a BLAKE2 digest of the arrays: 10–30 ms for 330 000 faces), so a mesh projected
+    on many views is checked once.  The first check of a mesh costs about as much as one
+    projection of it on a 1883 × 1883 detector: 0.4 s for 80 000 faces, 1.9 s for 330 000
+    (half of it the self-intersection test; icospheres, one core, measured against 0.6 s and
+    1.2 s for the projection).
+
+    Returns
+    -------
+    vertices : (n, 3) float64, faces : (m, 3) int64
+    """
+    v, f = mesh_arrays(vertices, faces, what)
+    key = _mesh_digest(v, f)
+    problems = _CHECKED.get(key)
+    if problems is None:
+        problems = tuple(_problems_welded_if_soup(v, f))
+        _CHECKED[key] = problems
+        while len(_CHECKED) > _CHECKED_MAX:
+            _CHECKED.popitem(last=False)
+    else:
+        _CHECKED.move_to_end(key)
+    if problems:
+        raise MeshCheckError(f"{what}: " + "; ".join(problems))
+    return v, f
 
 
 # --------------------------------------------------------------------------- surfaces / phantoms

@@ -241,7 +241,10 @@ def run(
     systems = {"dm": config.imaging, "dbt": _binned(config.imaging, config.dbt_binning)}
     t0 = time.perf_counter()
     outputs, view_files = [], {}
-    views_of = {mode: imaging_views(bounds, systems[mode], mode) for mode in modes}
+    n_surfaces = len(placed.surfaces)
+    views_of = {
+        mode: imaging_views(bounds, systems[mode], mode, n_surfaces=n_surfaces) for mode in modes
+    }
     n_views = sum(len(v) for v in views_of.values())
     for mode in modes:
         views = views_of[mode]

@@ -46,6 +46,7 @@ All arrays are float64 unless stated; inputs are never modified.
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import dataclass
 
 import numpy as np
@@ -55,6 +56,7 @@ from phantomgen.core.errors import PhantomgenError
 
 class DetectorError(PhantomgenError):
     """A detector setting or input image that cannot be used."""
+
 
 __all__ = [
     "FOCAL_SPOT_MM",
@@ -102,15 +104,26 @@ FOCAL_SPOT_MM = 0.3
 _FWHM_TO_SIGMA = 1.0 / (2.0 * math.sqrt(2.0 * math.log(2.0)))
 
 
+def _float(value) -> float:
+    """``float(value)`` for a number (also a 0-d array); NaN for a string, bool or non-number,
+    so that the range checks below reject it with their message."""
+    if isinstance(value, (str, bytes, bool)):
+        return math.nan
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        return math.nan
+
+
 def _positive(name, value):
-    v = float(value)
+    v = _float(value)
     if not (math.isfinite(v) and v > 0):
         raise DetectorError(f"{name} must be a finite number > 0, got {value!r}")
     return v
 
 
 def _nonneg(name, value):
-    v = float(value)
+    v = _float(value)
     if not (math.isfinite(v) and v >= 0):
         raise DetectorError(f"{name} must be a finite number >= 0, got {value!r}")
     return v
@@ -170,29 +183,35 @@ class DetectorModel:
     bits: int = 14
 
     def __post_init__(self):
-        t = float(self.se_thickness_um)
+        t = _float(self.se_thickness_um)
         if not (math.isfinite(t) and t > 0):
             raise DetectorError(
-                f"DetectorModel: se_thickness_um (a-Se thickness) must be > 0 µm, got {t!r}"
+                "DetectorModel: se_thickness_um (a-Se thickness) must be > 0 µm, "
+                f"got {self.se_thickness_um!r}"
             )
         _positive("DetectorModel: ehp_energy_ev (W)", self.ehp_energy_ev)
-        s = float(self.swank)
+        s = _float(self.swank)
         if not (math.isfinite(s) and 0.0 < s <= 1.0):
-            raise DetectorError(f"DetectorModel: swank factor must lie in (0, 1], got {s!r}")
+            raise DetectorError(
+                f"DetectorModel: swank factor must lie in (0, 1], got {self.swank!r}"
+            )
         _nonneg("DetectorModel: electronic_noise_e", self.electronic_noise_e)
         _positive("DetectorModel: pixel_mm", self.pixel_mm)
-        f = float(self.fill_factor)
+        f = _float(self.fill_factor)
         if not (math.isfinite(f) and 0.0 < f <= 1.0):
-            raise DetectorError(f"DetectorModel: fill_factor must lie in (0, 1], got {f!r}")
+            raise DetectorError(
+                f"DetectorModel: fill_factor must lie in (0, 1], got {self.fill_factor!r}"
+            )
         _nonneg("DetectorModel: charge_spread_um", self.charge_spread_um)
         _positive("DetectorModel: density_g_cm3", self.density_g_cm3)
         _positive("DetectorModel: gain_adu_per_e", self.gain_adu_per_e)
-        if not math.isfinite(float(self.offset_adu)):
+        if not math.isfinite(_float(self.offset_adu)):
             raise DetectorError(
                 f"DetectorModel: offset_adu must be finite, got {self.offset_adu!r}"
             )
         b = self.bits
-        if isinstance(b, bool) or int(b) != b or not 8 <= int(b) <= 32:
+        whole = isinstance(b, numbers.Integral) or (isinstance(b, float) and b.is_integer())
+        if isinstance(b, bool) or not whole or not 8 <= int(b) <= 32:
             raise DetectorError(f"DetectorModel: bits must be an integer in 8..32, got {b!r}")
 
     @property

@@ -26,13 +26,22 @@ per cent).
 
 from __future__ import annotations
 
+import math
+import numbers
 import time
 from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
 
 import numpy as np
 
 from phantomgen.core.errors import PhantomgenError
-from phantomgen.core.geometry import View, breast_views
+from phantomgen.core.geometry import (
+    MAX_DETECTOR_GIB,
+    GeometryError,
+    View,
+    breast_views,
+    check_detector_memory,
+)
 from phantomgen.core.phantom import SurfacePhantom
 from phantomgen.xray.detector import (
     VICTRE_GRID,
@@ -54,7 +63,7 @@ from phantomgen.xray.dosimetry import (
     spectral_dgn,
 )
 from phantomgen.xray.materials import contract_path_lengths, delta_mu_table, phantom_material_pairs
-from phantomgen.xray.project import path_lengths
+from phantomgen.xray.project import ProjectionError, path_lengths
 from phantomgen.xray.spectra import PRESETS as SPECTRUM_PRESETS
 from phantomgen.xray.spectra import Spectrum, make_spectrum
 from phantomgen.xray.systems import ImagingSystem
@@ -100,6 +109,44 @@ class ExposureSettings:
     bin_kev: float = 1.0
     seed: int = 0
 
+    def __post_init__(self):
+        if self.mas is not None:
+            # Clinical DM and DBT exposures are 20–300 mAs and a mammography tube delivers
+            # at most ~600 mAs per exposure; 1000 mAs leaves room for that and refuses typos
+            # (a µAs value, a missing decimal point) that would only saturate the detector.
+            _check_setting("mas", self.mas, 0.0, MAX_MAS, "mAs (--mas; omit it for AEC)")
+        # An AEC target of 1–10000 µGy at the detector spans every clinical calibration
+        # (~100–300 µGy behind the breast).
+        _check_setting("aec_detector_kerma_ugy", self.aec_detector_kerma_ugy, 0.0, 1e4, "µGy")
+        _check_setting("dbt_dose_factor", self.dbt_dose_factor, 0.0, 100.0, "(× the DM mAs)")
+        # The spectra are made at 0.5 keV; bins wider than 5 keV smear the K-edges of the
+        # Rh/Mo/Ag filters that shape a mammography beam.
+        _check_setting("bin_kev", self.bin_kev, 0.5, 5.0, "keV", lo_open=False)
+        for key in ("scatter", "noise"):
+            if not isinstance(getattr(self, key), (bool, np.bool_)):
+                raise ImagingError(
+                    f"ExposureSettings: {key} must be True or False, got {getattr(self, key)!r}"
+                )
+        seed = self.seed
+        if isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or seed < 0:
+            raise ImagingError(
+                f"ExposureSettings: seed must be an integer >= 0 (--seed), got {seed!r}"
+            )
+
+
+#: Largest tube load accepted, mAs (see :class:`ExposureSettings`).
+MAX_MAS = 1000.0
+
+
+def _check_setting(key, value, lo, hi, unit, *, lo_open=True):
+    ok = isinstance(value, numbers.Real) and not isinstance(value, bool)
+    ok = ok and math.isfinite(value) and (value > lo if lo_open else value >= lo) and value <= hi
+    if not ok:
+        rng = f"{'(' if lo_open else '['}{lo:g}, {hi:g}]"
+        raise ImagingError(
+            f"ExposureSettings: {key} must be a finite number in {rng} {unit}, got {value!r}"
+        )
+
 
 @dataclass(frozen=True)
 class ViewImage:
@@ -117,7 +164,8 @@ class ViewImage:
     path_breast_mm : (rows, cols) float32
         Path length through the outer surface (the breast mask is > 0).
     info : dict
-        Angle, mAs, spectrum, SPR, timings.
+        Index, angle, mAs, saturated fraction (the view's time is in the record's
+        ``timings``).
     """
 
     view: View
@@ -141,7 +189,13 @@ def beam_spectrum(system: ImagingSystem, mode: str, bin_kev: float = 1.0) -> Spe
 
 def stacked_path_lengths(phantom: SurfacePhantom, view: View) -> np.ndarray:
     """(s, rows, cols) float32 path lengths, surfaces in phantom order, mm."""
-    return np.stack([path_lengths(s.vertices, s.faces, view) for s in phantom.surfaces])
+    out = []
+    for s in phantom.surfaces:
+        try:
+            out.append(path_lengths(s.vertices, s.faces, view))
+        except ProjectionError as exc:
+            raise ProjectionError(f"surface {s.name!r}: {exc}") from exc
+    return np.stack(out)
 
 
 def expected_moments(
@@ -248,7 +302,8 @@ def presentation_image(raw_e: np.ndarray, flat_e, breast: np.ndarray) -> np.ndar
     p = -np.log(np.clip(raw_e, 1.0, None) / flat_e)
     lo, mid, hi = np.percentile(p[breast], [5, 50, 95]) if breast.any() else (0.0, 0.5, 1.0)
     gamma = 6.0 / max(hi - lo, 1e-6)
-    display = 1.0 / (1.0 + np.exp(-gamma * (p - mid)))
+    with np.errstate(over="ignore"):  # exp → inf far below the curve: display → 0, as it should
+        display = 1.0 / (1.0 + np.exp(-gamma * (p - mid)))
     return np.rint(display * 4095).astype(np.uint16)
 
 
@@ -316,7 +371,29 @@ def imaging_frame(phantom: SurfacePhantom) -> tuple[SurfacePhantom, np.ndarray]:
     return placed, bounds
 
 
-def imaging_views(placed_bounds: np.ndarray, system: ImagingSystem, mode: str) -> list[View]:
+#: Bytes per detector pixel that :func:`simulate` holds per view it keeps (raw and
+#: presentation uint16, expected signal and breast path float32).
+KEPT_BYTES_PER_PIXEL = 12
+#: Bytes per pixel of working arrays (signal moments, line integrals, blur, scatter and
+#: noise in float64) at the peak of one view, plus 8 per surface (its path lengths, float32,
+#: of the central view and of the current one).  Measured with tracemalloc (peak 225–400
+#: bytes per pixel for 1–5 views of a two-surface phantom); rounded up.
+WORKING_BYTES_PER_PIXEL = 320
+
+
+def simulate_bytes_per_pixel(n_views: int, n_surfaces: int) -> int:
+    """Estimated peak bytes per detector pixel of :func:`simulate`."""
+    return KEPT_BYTES_PER_PIXEL * n_views + 8 * n_surfaces + WORKING_BYTES_PER_PIXEL
+
+
+def imaging_views(
+    placed_bounds: np.ndarray,
+    system: ImagingSystem,
+    mode: str,
+    *,
+    n_surfaces: int = 1,
+    max_gib: float = MAX_DETECTOR_GIB,
+) -> list[View]:
     """The views :func:`simulate` images: the DM view or the system's DBT sweep.
 
     Parameters
@@ -325,11 +402,39 @@ def imaging_views(placed_bounds: np.ndarray, system: ImagingSystem, mode: str) -
         The bounds from :func:`imaging_frame`, mm.
     system : ImagingSystem
     mode : {"dm", "dbt"}
+    n_surfaces : int
+        Surfaces of the phantom (for the memory estimate).
+    max_gib : float
+        Refuse (:class:`ImagingError`, before anything is allocated) when the estimated peak
+        memory of :func:`simulate` on these views, :func:`simulate_bytes_per_pixel` × the
+        detector pixels, exceeds this many GiB.
     """
     if mode not in ("dm", "dbt"):
         raise ImagingError(f"mode must be 'dm' or 'dbt', got {mode!r}")
+    if not isinstance(system, ImagingSystem):
+        raise ImagingError(
+            f"system must be an ImagingSystem (phantomgen.xray.systems.load_system), got "
+            f"{type(system).__name__}"
+        )
     geometry = system.dm_geometry() if mode == "dm" else system.geometry
-    return breast_views(geometry, placed_bounds)
+    views = breast_views(geometry, placed_bounds)
+    what = f"the {mode.upper()} {'image' if mode == 'dm' else 'sweep'} of system {system.name!r}"
+    if mode == "dbt":
+        what += f" ({len(views)} views)"
+    try:
+        check_detector_memory(
+            what,
+            views[0].shape,
+            views[0].pixel_mm,
+            simulate_bytes_per_pixel(len(views), n_surfaces),
+            max_gib=max_gib,
+        )
+    except GeometryError as exc:
+        size = np.ptp(np.asarray(placed_bounds, dtype=float), axis=0)
+        raise ImagingError(
+            f"{exc}; the breast spans {size[0]:.6g} × {size[1]:.6g} × {size[2]:.6g} mm"
+        ) from exc
+    return views
 
 
 def simulate(
@@ -362,10 +467,27 @@ def simulate(
     views : list of ViewImage
     record : dict
         Exposure (mAs per view, kVp, spectrum, HVL), entrance air kerma, SPR, the
-        compressed state, seed and timings — JSON-able.
+        compressed state and seed — JSON-able, and the same for the same inputs and seed
+        but for ``"timings"``: ``{"total_s": wall time, "views_s": [time of each view]}``.
+
+    Raises
+    ------
+    ImagingError
+        An uncompressed phantom, a detector that would need more than
+        :data:`~phantomgen.core.geometry.MAX_DETECTOR_GIB` GiB, arguments of the wrong type.
     """
     if mode not in ("dm", "dbt"):
         raise ImagingError(f"mode must be 'dm' or 'dbt', got {mode!r}")
+    for name, value, cls, how in (
+        ("phantom", phantom, SurfacePhantom, "phantomgen.core.folder.read_phantom"),
+        ("system", system, ImagingSystem, "phantomgen.xray.systems.load_system"),
+        ("settings", settings, ExposureSettings, "ExposureSettings(...)"),
+    ):
+        if not isinstance(value, cls):
+            raise ImagingError(
+                f"{name} must be {'an' if cls.__name__[0] in 'AEIOU' else 'a'} {cls.__name__} "
+                f"({how}), got {type(value).__name__}"
+            )
     report = progress or (lambda stage, done, total: None)
     t_start = time.perf_counter()
     rng = np.random.default_rng(settings.seed)
@@ -373,7 +495,7 @@ def simulate(
     phantom, bounds = imaging_frame(phantom)
     state = phantom.compression
     thickness = state.thickness_mm
-    views = imaging_views(bounds, system, mode)
+    views = imaging_views(bounds, system, mode, n_surfaces=len(phantom.surfaces))
 
     def lengths_of(k: int, view: View) -> np.ndarray:
         if path_lengths_of is None:
@@ -422,7 +544,7 @@ def simulate(
     area = float(np.count_nonzero(breast_c)) * central.pixel_mm[0] * central.pixel_mm[1]
     spr = spr_boone2000(thickness, breast_diameter_from_area(area)) if settings.scatter else 0.0
 
-    out = []
+    out, view_times = [], []
     for k, view in enumerate(views):
         t0 = time.perf_counter()
         lengths = lengths_c if view is central else lengths_of(k, view)
@@ -463,10 +585,10 @@ def simulate(
                     "angle_deg": float(geometry.angles_deg()[k]),
                     "mas": mas_view,
                     "saturated_breast_fraction": saturated,
-                    "time_s": time.perf_counter() - t0,
                 },
             )
         )
+        view_times.append(time.perf_counter() - t0)
         report(f"{mode} views", k + 1, len(views))
 
     entrance_distance = geometry.source_to_detector_mm - geometry.breast_support_gap_mm - thickness
@@ -494,7 +616,8 @@ def simulate(
         "focal_spot_sigma_mm": fs_sigma,
         "detector": asdict(model),
         "settings": asdict(settings),
-        "wall_time_s": time.perf_counter() - t_start,
+        # every timing in one block: the rest of the record is the same for the same inputs
+        "timings": {"total_s": time.perf_counter() - t_start, "views_s": view_times},
     }
     return out, record
 
@@ -516,8 +639,6 @@ def write_images(
     ``dbt/proj_XX_for_presentation.dcm``, ``dbt/proj_XX.png``.  Returns the paths
     written, relative to ``out_dir``.
     """
-    from pathlib import Path
-
     from phantomgen.xray.image_io import (
         AcquisitionInfo,
         dicom_dataset,
@@ -526,7 +647,15 @@ def write_images(
         write_tiff16,
     )
 
+    if laterality not in ("L", "R"):
+        raise ImagingError(f"laterality must be 'L' or 'R' (--laterality), got {laterality!r}")
+    if not isinstance(subject_id, str) or not subject_id:
+        raise ImagingError(f"subject_id must be a non-empty string, got {subject_id!r}")
+    if not views:
+        raise ImagingError("no views to write: simulate() returned none")
     out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise ImagingError(f"{out}: exists and is not a folder; give a folder for the images")
     mode = record["mode"]
     spec = SPECTRUM_PRESETS[system.dm_spectrum if mode == "dm" else system.dbt_spectrum]
     geometry = system.dm_geometry() if mode == "dm" else system.geometry
@@ -557,6 +686,12 @@ def write_images(
             # the C-arm angle: the paddles' rotation (MLO) plus the source's sweep angle
             angle_deg=state["angle_deg"] + v.info["angle_deg"],
             compression_force_n=state["force_n"],
+            carm_angle_deg=state["angle_deg"],
+            source_to_isocenter_mm=geometry.source_to_pivot_mm,
+            detector_rotates=geometry.detector_rotates,
+            focal_spot_mm=system.focal_spot_mm,
+            hvl_mm_al=record["hvl_mm_al"],
+            exposure_control_mode="AUTOMATIC" if record["aec"] else "MANUAL",
             subject_id=subject_id,
             provenance={"seed": record["settings"]["seed"], **(provenance or {})},
         )

@@ -33,10 +33,19 @@ of a fan around a vertex contains the moved point.
 
 from __future__ import annotations
 
+import numbers
+
 import numpy as np
 
 from phantomgen.core.errors import PhantomgenError
-from phantomgen.core.geometry import View
+from phantomgen.core.geometry import (
+    MAX_DETECTOR_GIB,
+    PIXEL_MM_RANGE,
+    GeometryError,
+    View,
+    check_detector_memory,
+)
+from phantomgen.core.meshcheck import MeshCheckError, check_surface, mesh_arrays
 
 # (a, b) corner pairs of the three triangle edges, in triangle order.
 _EDGES = ((0, 1), (1, 2), (2, 0))
@@ -87,7 +96,14 @@ def project_vertices(vertices: np.ndarray, view: View) -> np.ndarray:
         )
     hit = d / frac[:, None]  # from the source to the detector plane
     rel = (s - o) + hit
-    return np.stack([(rel @ u) / view.pixel_mm[0], (rel @ v) / view.pixel_mm[1]], axis=1)
+    xy = np.stack([(rel @ u) / view.pixel_mm[0], (rel @ v) / view.pixel_mm[1]], axis=1)
+    if not np.isfinite(xy).all():
+        k = int(np.flatnonzero(~np.isfinite(xy).all(axis=1))[0])
+        raise ProjectionError(
+            f"point {k} does not project to a finite detector position (it is NaN, infinite, "
+            "or too far off the detector for float64); check the coordinates (mm)"
+        )
+    return xy
 
 
 _TINY = np.finfo(np.float64).smallest_subnormal  # val > 0  <=>  val >= _TINY, exactly
@@ -185,6 +201,7 @@ def path_lengths(
     dtype=np.float32,
     check_closed: bool = True,
     return_crossings: bool = False,
+    check: bool = True,
 ):
     """Length of each pixel's ray inside a closed surface.
 
@@ -207,16 +224,40 @@ def path_lengths(
         Verify ``Σ sign(n·d) = 0`` at every pixel and raise if not.
     return_crossings : bool
         Also return the (rows, cols) int32 number of crossings per pixel.
+    check : bool
+        Check the surface first, as ``phantomgen validate`` does (closed, manifold,
+        outward, no degenerate faces, not self-intersecting:
+        :func:`phantomgen.core.meshcheck.check_surface`; remembered per mesh content, so a
+        mesh projected on many views is checked once).  Off, only the O(n + m) checks
+        below run.
 
     Returns
     -------
     (rows, cols) ndarray of ``dtype``
         Path length in mm.  Inputs are not modified.
+
+    Raises
+    ------
+    ProjectionError
+        Always checked, before any allocation: the view's pitch within
+        :data:`~phantomgen.core.geometry.PIXEL_MM_RANGE` and its arrays within
+        :data:`~phantomgen.core.geometry.MAX_DETECTOR_GIB`; a mesh that is empty, of the
+        wrong shape, with a NaN / infinite vertex, non-integer or out-of-range face indices.
+        With ``check``: the surface problems.  Always: vertices behind the source or beyond
+        the detector, an open or inward mesh seen by the rays.
     """
+    if not isinstance(view, View):
+        raise ProjectionError(
+            f"view must be a View (phantomgen.core.geometry.read_view), got {type(view).__name__}"
+        )
+    if not isinstance(max_pairs, numbers.Integral) or max_pairs < 1:
+        raise ProjectionError(f"max_pairs must be an integer >= 1, got {max_pairs!r}")
+    check_view(view, bytes_per_pixel=_BYTES_PER_PIXEL + 8 * bool(return_crossings))
+    try:
+        vertices, f = (check_surface if check else mesh_arrays)(vertices, faces, "mesh")
+    except MeshCheckError as exc:
+        raise ProjectionError(f"cannot project {exc}") from exc
     rows, cols = view.shape
-    f = np.asarray(faces, dtype=np.int64)
-    if f.ndim != 2 or f.shape[1] != 3 or len(f) == 0:
-        raise ProjectionError(f"faces must be a non-empty (m, 3) array, got shape {f.shape}")
     tab = _triangle_tables(vertices, f, view)
     r0, c0, c1, nrow = _row_extent(tab, rows, cols)
     est = nrow * np.maximum(c1 - c0 + 1, 0)  # bounding-box pairs: an upper bound for chunking
@@ -261,6 +302,37 @@ def path_lengths(
     if return_crossings:
         return out, count.reshape(rows, cols).astype(np.int32)
     return out
+
+
+#: Peak bytes per detector pixel of :func:`path_lengths` (float64 sums, closedness check,
+#: source distances and the output): 62 measured with tracemalloc, rounded up.
+_BYTES_PER_PIXEL = 72
+
+
+def check_view(
+    view: View, *, bytes_per_pixel: float = _BYTES_PER_PIXEL, max_gib: float = MAX_DETECTOR_GIB
+) -> None:
+    """Refuse a view :func:`path_lengths` should not project, before allocating anything.
+
+    The pitch must lie in :data:`~phantomgen.core.geometry.PIXEL_MM_RANGE` (10 µm to 5 mm)
+    and the detector's arrays (``rows × cols × bytes_per_pixel``) within ``max_gib`` GiB.
+
+    Raises
+    ------
+    ProjectionError
+    """
+    lo, hi = PIXEL_MM_RANGE
+    if not all(lo <= p <= hi for p in view.pixel_mm):
+        raise ProjectionError(
+            f"pixel_mm {list(view.pixel_mm)} is outside {lo:g}–{hi:g} mm (10 µm to 5 mm; "
+            "mammography detectors have 0.05–0.14 mm); give the pitch in mm"
+        )
+    try:
+        check_detector_memory(
+            "path_lengths", view.shape, view.pixel_mm, bytes_per_pixel, max_gib=max_gib
+        )
+    except GeometryError as exc:
+        raise ProjectionError(str(exc)) from exc
 
 
 def _source_to_pixel_mm(view: View) -> np.ndarray:

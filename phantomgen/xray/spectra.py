@@ -38,6 +38,7 @@ from phantomgen.core.errors import PhantomgenError
 class SpectrumError(PhantomgenError):
     """An x-ray spectrum request that cannot be modelled."""
 
+
 __all__ = [
     "AL_DENSITY_G_CM3",
     "KVP_RANGE",
@@ -329,8 +330,11 @@ class Spectrum:
             raise SpectrumError("Spectrum: energies_kev and fluence must be (k,) arrays, k ≥ 1")
         if np.any(f < 0) or not np.all(np.isfinite(f)):
             raise SpectrumError("Spectrum: fluence must be finite and ≥ 0")
-        if not self.distance_mm > 0:
-            raise SpectrumError(f"Spectrum: distance_mm must be > 0; got {self.distance_mm!r}")
+        d = _as_float(self.distance_mm)
+        if d is None or not (math.isfinite(d) and d > 0):
+            raise SpectrumError(
+                f"Spectrum: distance_mm must be a finite number > 0; got {self.distance_mm!r}"
+            )
         e.flags.writeable = False
         f.flags.writeable = False
         object.__setattr__(self, "energies_kev", e)
@@ -385,11 +389,21 @@ class Spectrum:
         return rebin(self, bin_kev)
 
 
+def _as_float(value):
+    """``float(value)`` for a number (also a 0-d array), None for a string, bool or non-number."""
+    if isinstance(value, (str, bytes, bool)):
+        return None
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        return None
+
+
 def _positive(what, value):
-    value = float(value)
-    if not (math.isfinite(value) and value > 0):
+    v = _as_float(value)
+    if v is None or not (math.isfinite(v) and v > 0):
         raise SpectrumError(f"{what} must be a positive finite number of mm; got {value!r}")
-    return value
+    return v
 
 
 def rebin_fluence(energies_kev, fluence, bin_kev, new_bin_kev):
@@ -405,6 +419,10 @@ def rebin_fluence(energies_kev, fluence, bin_kev, new_bin_kev):
     f = np.asarray(fluence, dtype=float)
     if e.ndim != 1 or e.shape != f.shape:
         raise SpectrumError("rebin_fluence: energies_kev and fluence must both be (k,)")
+    if _as_float(new_bin_kev) is None or not math.isfinite(_as_float(new_bin_kev)):
+        raise SpectrumError(
+            f"rebin_fluence: new_bin_kev must be a finite number of keV; got {new_bin_kev!r}"
+        )
     if not new_bin_kev >= bin_kev * (1 - 1e-9):
         raise SpectrumError(
             f"rebin_fluence: new_bin_kev={new_bin_kev} is finer than the current {bin_kev} keV; "

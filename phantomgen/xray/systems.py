@@ -26,10 +26,20 @@ A user system is a TOML file with the same fields as :class:`ImagingSystem`
 from __future__ import annotations
 
 import tomllib
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import MISSING, asdict, dataclass, fields, replace
 from pathlib import Path
 
-from phantomgen.core.geometry import SIEMENS_LIKE, GeometryError, SystemGeometry
+from phantomgen.core.geometry import (
+    SIEMENS_LIKE,
+    FieldError,
+    GeometryError,
+    SystemGeometry,
+    check_pixel_mm,
+    check_real,
+    describe_value,
+)
+from phantomgen.xray.spectra import KVP_RANGE
+from phantomgen.xray.spectra import PRESETS as SPECTRUM_PRESETS
 
 
 @dataclass(frozen=True)
@@ -69,16 +79,35 @@ class ImagingSystem:
     focal_spot_mm: float = 0.3
 
     def __post_init__(self):
-        g = self.geometry
-        if not (0 < g.source_to_pivot_mm <= g.source_to_detector_mm):
-            raise GeometryError(
-                f"system {self.name!r}: source_to_pivot_mm must be in (0, source_to_detector_mm]"
-                f" = (0, {g.source_to_detector_mm}], got {g.source_to_pivot_mm}"
+        # The geometry checks its own fields (SystemGeometry.__post_init__).
+        for key in ("name", "manufacturer", "model"):
+            value = getattr(self, key)
+            if not isinstance(value, str) or (key == "name" and not value):
+                raise FieldError(
+                    "imaging system",
+                    key,
+                    "a non-empty string" if key == "name" else "a string",
+                    value,
+                )
+        owner = f"system {self.name!r}"
+        if not isinstance(self.geometry, SystemGeometry):
+            raise FieldError(
+                owner, "geometry", "a SystemGeometry ([geometry] table)", self.geometry
             )
-        if g.n_views < 1 or g.arc_deg < 0 or g.pixel_mm <= 0 or self.dm_pixel_mm <= 0:
-            raise GeometryError(
-                f"system {self.name!r}: need n_views >= 1, arc_deg >= 0 and positive pixel sizes"
-            )
+        check_pixel_mm(owner, "dm_pixel_mm", self.dm_pixel_mm)
+        for key in ("dm_spectrum", "dbt_spectrum"):
+            value = getattr(self, key)
+            if not isinstance(value, str) or value not in SPECTRUM_PRESETS:
+                raise FieldError(
+                    owner, key, f"one of the spectra {sorted(SPECTRUM_PRESETS)}", value
+                )
+        lo, hi = KVP_RANGE
+        for key in ("dm_kvp", "dbt_kvp"):
+            check_real(owner, key, getattr(self, key), lo, hi, unit="kV")
+        if not isinstance(self.dm_grid, bool):
+            raise FieldError(owner, "dm_grid", "true or false", self.dm_grid)
+        # Mammography focal spots are 0.1 mm (magnification) and 0.3 mm nominal.
+        check_real(owner, "focal_spot_mm", self.focal_spot_mm, 0.0, 5.0, unit="mm")
 
     def dm_geometry(self) -> SystemGeometry:
         """The single-view DM geometry (0°, DM pitch)."""
@@ -128,36 +157,77 @@ PRESETS: dict[str, ImagingSystem] = {
 }
 
 
+def _fields_of(cls, skip=()) -> dict:
+    """{field name: required?} of a dataclass."""
+    return {
+        f.name: f.default is MISSING and f.default_factory is MISSING
+        for f in fields(cls)
+        if f.name not in skip
+    }
+
+
 def load_system(name_or_path: str | Path) -> ImagingSystem:
     """A preset by name, or a user system from a TOML file.
 
     The TOML holds the :class:`ImagingSystem` fields at top level and a
     ``[geometry]`` table with the :class:`SystemGeometry` fields (``name`` may be
-    left out there).  Unknown or missing keys are errors naming the key.
+    left out there).  Unknown or missing keys, values of the wrong type or out of range,
+    an unknown spectrum name: :class:`GeometryError` naming the file, the key and what
+    it must be.
     """
     key = str(name_or_path)
     if key in PRESETS:
         return PRESETS[key]
+    presets = ", ".join(PRESETS)
+    if not key.strip():
+        raise GeometryError(f"no system given; give a preset ({presets}) or a system TOML file")
     path = Path(key)
+    if path.is_dir():
+        raise GeometryError(
+            f"system {key!r} is a directory; give a preset ({presets}) or a system TOML file"
+        )
     if not path.is_file():
         raise GeometryError(
-            f"unknown system {key!r}: not a preset ({', '.join(PRESETS)}) and no such TOML file"
+            f"unknown system {key!r}: not a preset ({presets}) and no such TOML file"
         )
     try:
-        doc = tomllib.loads(path.read_text())
+        doc = tomllib.loads(path.read_bytes().decode("utf-8"))
+    except OSError as exc:
+        raise GeometryError(f"{path}: cannot read the system file ({exc.strerror})") from exc
+    except UnicodeDecodeError as exc:
+        raise GeometryError(f"{path}: not a text (UTF-8 TOML) file ({exc.reason})") from exc
     except tomllib.TOMLDecodeError as exc:
         raise GeometryError(f"{path}: not valid TOML ({exc})") from exc
-    geo = dict(doc.pop("geometry", {}) or {})
-    geo.setdefault("name", doc.get("name", path.stem))
-    for cls, d, where in ((SystemGeometry, geo, "[geometry]"), (ImagingSystem, doc, "top level")):
-        names = {f.name for f in fields(cls)} - ({"geometry"} if cls is ImagingSystem else set())
-        unknown = sorted(set(d) - names)
+    geo = doc.pop("geometry", None)
+    geo_keys = _fields_of(SystemGeometry)
+    if not isinstance(geo, dict):
+        need = [k for k, required in geo_keys.items() if required and k != "name"]
+        raise GeometryError(
+            f"{path}: needs a [geometry] table with {need}"
+            + ("" if geo is None else f"; 'geometry' is {describe_value(geo)}")
+        )
+    geo = dict(geo)
+    top_name = doc.get("name")  # a bad one is reported as the top-level key, below
+    geo.setdefault("name", top_name if isinstance(top_name, str) and top_name else path.stem)
+    top_keys = _fields_of(ImagingSystem, skip=("geometry",))
+    for d, names, where in ((geo, geo_keys, "[geometry]"), (doc, top_keys, "top level")):
+        unknown = sorted(set(d) - set(names))
         if unknown:
             raise GeometryError(
                 f"{path}: unknown keys at {where}: {unknown}; allowed {sorted(names)}"
             )
+        missing = [k for k, required in names.items() if required and k not in d]
+        if missing:
+            raise GeometryError(f"{path}: missing keys at {where}: {missing}")
     try:
         geometry = SystemGeometry(**geo)
+    except FieldError as exc:
+        raise GeometryError(
+            f"{path}: [geometry] {exc.key} must be {exc.expected}, got {describe_value(exc.value)}"
+        ) from exc
+    try:
         return ImagingSystem(geometry=geometry, **doc)
-    except TypeError as exc:
-        raise GeometryError(f"{path}: {exc}") from exc
+    except FieldError as exc:
+        raise GeometryError(
+            f"{path}: {exc.key} must be {exc.expected}, got {describe_value(exc.value)}"
+        ) from exc

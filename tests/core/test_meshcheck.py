@@ -501,3 +501,72 @@ def test_read_only_and_non_contiguous_inputs():
     ff.flags.writeable = False
     assert surface_problems(vv, ff) == []
     assert points_inside(vv, ff, np.zeros((1, 3)))[0]
+
+
+# --------------------------------------------------------------------------- before use
+
+
+def _nan_vertex_17(v, f):
+    v = v.copy()
+    v[17] = np.nan
+    return v, f
+
+
+def _face_3_out_of_range(v, f):
+    f = f.copy()
+    f[3, 1] = 1000
+    return v, f
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        (_nan_vertex_17, "vertex 17 is NaN"),
+        (_face_3_out_of_range, "face 3 refers to vertex 1000 but the mesh has 42 vertices"),
+        (lambda v, f: (v, f + 0.25), "integer vertex indices"),
+        (lambda v, f: (v, f.astype(bool)), "numbers"),
+        (lambda v, f: (v[:, :2], f), r"\(n, 3\)"),
+        (lambda v, f: (v, f[:, :2]), r"\(m, 3\)"),
+        (lambda v, f: (v[:0], f[:0]), "empty"),
+        (lambda v, f: (v, None), "numbers"),
+    ],
+)
+def test_mesh_arrays_name_the_problem(change, message):
+    v, f = change(*sphere(1))
+    with pytest.raises(mc.MeshCheckError, match=message) as exc:
+        mc.mesh_arrays(v, f, "surface 'x'")
+    assert str(exc.value).startswith("surface 'x': ") and "\n" not in str(exc.value)
+
+
+def test_mesh_arrays_converts_and_does_not_copy_needlessly():
+    v, f = sphere(1)
+    v2, f2 = mc.mesh_arrays(v, f.astype(np.uint32))
+    assert v2 is v and f2.dtype == np.int64 and np.array_equal(f2, f)
+    _, f3 = mc.mesh_arrays(v, f.astype(float))
+    assert f3.dtype == np.int64 and np.array_equal(f3, f)
+
+
+def test_check_surface_runs_the_validate_checks_once_per_mesh(monkeypatch):
+    v, f = sphere(2, center=(0.123, 0.0, 0.0))  # content not checked by another test
+    calls = []
+    real = mc.surface_problems
+    monkeypatch.setattr(mc, "surface_problems", lambda *a: calls.append(1) or real(*a))
+    mc.check_surface(v, f)
+    mc.check_surface(v.copy(), f.copy())  # same content: remembered
+    assert len(calls) == 1
+    with pytest.raises(mc.MeshCheckError, match="inward"):
+        mc.check_surface(v, f[:, ::-1])
+    with pytest.raises(mc.MeshCheckError, match="inward"):
+        mc.check_surface(v, f[:, ::-1])  # a remembered failure fails again
+    assert len(calls) == 2
+    with pytest.raises(mc.MeshCheckError, match="not closed"):
+        mc.check_surface(v, f[1:])
+
+
+def test_check_surface_welds_a_triangle_soup_only_when_open():
+    v, f = sphere(2)
+    soup_v = v[f].reshape(-1, 3)  # STL: three vertices per triangle
+    soup_f = np.arange(len(soup_v)).reshape(-1, 3)
+    mc.check_surface(soup_v, soup_f)
+    with pytest.raises(mc.MeshCheckError, match="coincident vertices merged.*not closed"):
+        mc.check_surface(soup_v[3:], soup_f[1:] - 3)

@@ -51,18 +51,54 @@ def test_eta_matches_reference_and_k_edge():
     assert np.all(thin < eta)
 
 
+def q_escape_reference(e_kev, t_um=200.0, rho=4.28):
+    """Independent q(E): the same model integrated by adaptive quadrature (scipy.quad) from
+    xraydb's Se K edge (jump ratio, fluorescence yield), K lines and Elam cross-sections."""
+    from scipy import integrate
+    from scipy.special import expn
+
+    edge = xraydb.xray_edge("Se", "K")
+    lines = xraydb.xray_lines("Se", "K").values()
+    e_k = sum(ln.intensity * ln.energy for ln in lines) / sum(ln.intensity for ln in lines) / 1e3
+    t = t_um * 1e-3  # mm
+
+    def mu(e, kind="total"):
+        return float(xraydb.mu_elam("Se", e * 1e3, kind=kind)) * rho / 10.0
+
+    mu_k = mu(e_k)
+    out = []
+    for e in e_kev:
+        if e <= edge.energy / 1e3:
+            out.append(0.0)
+            continue
+        m = mu(e)
+
+        def f(z, m=m):
+            return m * math.exp(-m * z) * 0.5 * (expn(2, mu_k * z) + expn(2, mu_k * (t - z)))
+
+        p_esc = integrate.quad(f, 0.0, t, limit=200)[0] / -math.expm1(-m * t)
+        out.append(mu(e, "photo") / m * (1 - 1 / edge.jump_ratio) * edge.fyield * p_esc)
+    return np.array(out), e_k
+
+
 def test_k_escape():
     model = det.DetectorModel()
-    q, e_k = det.k_escape(model, np.array([12.0, 12.6, 13.0, 20.0, 28.0]))
-    assert 11.2 < e_k < 11.6
-    assert np.all(q[:2] == 0.0)
-    assert np.all((q[2:] > 0.02) & (q[2:] < 0.3))
-    # escape lowers the mean signal by q · E_K / E above the edge
+    e = np.array([12.0, 12.6, 13.0, 20.0, 28.0])
+    q, e_k = det.k_escape(model, e)
+    q_ref, e_k_ref = q_escape_reference(e)
+    # Se Kα2 11.18, Kα1 11.22, Kβ1 12.50 keV: the intensity-weighted mean is 11.39 keV
+    assert e_k == pytest.approx(e_k_ref, rel=1e-12) and 11.18 < e_k < 12.50
+    assert np.all(q[:2] == 0.0)  # below the K edge (12.66 keV)
+    # 64-point Gauss-Legendre against adaptive quadrature: measured to agree to 3e-7
+    np.testing.assert_allclose(q, q_ref, rtol=1e-5, atol=0)
+    # escape lowers the mean signal by q · E_K / E above the edge: the exact sum
     m0, m1 = det.DetectorModel(), det.DetectorModel(escape=True)
     L = np.zeros((E.size, 2, 2))
     s0 = det.mean_signal_e(m0, E, toy_fluence(), L)
     s1 = det.mean_signal_e(m1, E, toy_fluence(), L)
-    assert np.all(s1 < s0) and np.all(s1 > 0.85 * s0)
+    q_e, _ = det.k_escape(m1, E)
+    w = toy_fluence() * det.absorption_efficiency(m1, E)  # absorbed photons per bin (∝)
+    np.testing.assert_allclose(s1, s0 * np.sum(w * (E - q_e * e_k)) / np.sum(w * E), rtol=1e-12)
 
 
 # --------------------------------------------------------------------------- mean signal

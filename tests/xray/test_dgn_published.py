@@ -27,6 +27,7 @@ Tolerances, measured first (benchmark run of the shipped table):
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -39,6 +40,8 @@ from phantomgen.xray.spectra import (
     hvl_from_fluence,
     make_spectrum,
 )
+
+ROOT = Path(__file__).resolve().parents[2]
 
 #: (HVL mm Al, thickness cm, Dance 2000 g) at 3 cm, all within THIN_TOL_PCT.
 THIN = [(0.30, 3.0, 0.274), (0.40, 3.0, 0.342), (0.50, 3.0, 0.406), (0.60, 3.0, 0.466)]
@@ -122,6 +125,18 @@ def test_provenance_is_json_ready_and_says_own_monte_carlo():
     assert "own Monte Carlo" in p["origin"] and "not a published" in p["origin"]
     assert p["seed"] == dos.load_dgn_table().seed
     cmp_ = p["comparison_with_published"]
+    # the quoted figures are the committed benchmark's, recomputed from its per-point rows
+    bench = json.loads((ROOT / cmp_["results"]).read_text(encoding="utf-8"))
     for key in ("dance2000_g", "dance_s", "dance_g_times_s"):
         s = cmp_[key]
-        assert s["max_abs_diff_pct"] >= s["median_abs_diff_pct"] >= 0
+        diff = np.array([row["diff_pct"] for row in bench["comparisons"][key]])
+        assert s["n"] == diff.size
+        assert s["median_diff_pct"] == pytest.approx(np.median(diff), abs=0.01)  # 2 decimals
+        assert s["median_abs_diff_pct"] == pytest.approx(np.median(np.abs(diff)), abs=0.01)
+        assert s["max_abs_diff_pct"] == pytest.approx(np.abs(diff).max(), abs=0.01)
+        assert s["diff_pct_range"] == pytest.approx([diff.min(), diff.max()], abs=0.01)
+    # and the points pinned above are the benchmark's measured differences
+    rows = {(r["hvl_mm_al"], r["thickness_cm"]): r for r in bench["comparisons"]["dance2000_g"]}
+    for hvl, t_cm, g, measured in BAND:
+        assert rows[(hvl, t_cm)]["published"] == g
+        assert rows[(hvl, t_cm)]["diff_pct"] == pytest.approx(measured, abs=0.005)

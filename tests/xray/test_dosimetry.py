@@ -385,7 +385,10 @@ def test_spectral_dgn_and_mgd(table):
     sel = (table.energies_kev >= 5) & (table.energies_kev <= s.energies_kev.max())
     mono = table.dgn_at(table.energies_kev[sel], 50.0, 0.2)
     assert mono.min() < d < mono.max()
-    assert 0.15 < d < 0.5
+    # measured 0.3050 from the shipped table; ±1.5 %: test_dgn_published's allowance for a
+    # pinned point (0.8 % interpolation + 3 × 0.2 % statistics), the 50 % value of this
+    # spectrum being pinned there against Dance's g × s
+    assert d == pytest.approx(0.3050, rel=0.015)
     d50 = dos.spectral_dgn(s.energies_kev, s.fluence, 50.0, 0.5, table)
     assert d50 < d
     assert dos.mean_glandular_dose_mgy(s, 50.0, 0.2, 7.0, table) == pytest.approx(7.0 * d)

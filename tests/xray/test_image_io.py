@@ -1,14 +1,11 @@
 """DICOM, TIFF and PNG outputs read back with pydicom / Pillow."""
 
 import numpy as np
+import pydicom
 import pytest
+from PIL import Image
 
-pydicom = pytest.importorskip("pydicom")
-PIL = pytest.importorskip("PIL")
-
-from PIL import Image  # noqa: E402
-
-from phantomgen.xray.image_io import (  # noqa: E402
+from phantomgen.xray.image_io import (
     BREAST_PROJECTION_FOR_PROCESSING,
     DM_FOR_PRESENTATION,
     DM_FOR_PROCESSING,

@@ -1,6 +1,7 @@
 """The imaging chain on analytic phantoms: slab transmission, exposure, determinism, files."""
 
 import numpy as np
+import pydicom
 import pytest
 import trimesh
 
@@ -19,8 +20,6 @@ from phantomgen.xray.imaging import (
 )
 from phantomgen.xray.materials import linear_attenuation_per_mm
 from phantomgen.xray.systems import ImagingSystem
-
-pydicom = pytest.importorskip("pydicom")
 
 COARSE = ImagingSystem(
     "coarse",
@@ -100,7 +99,7 @@ def test_uniform_slab_matches_analytic_polyenergetic_signal():
     dgn = spectral_dgn(e, spectrum.fluence, 40.0, 0.0)
     assert record["dosimetry"]["glandular_fraction_by_weight"] == 0.0
     assert record["mean_glandular_dose_mgy"] == pytest.approx(dgn * esak, rel=1e-12)
-    assert 0.2 < record["dosimetry"]["dgn_mgy_per_mgy"] < 0.6
+    assert record["dosimetry"]["dgn_mgy_per_mgy"] == pytest.approx(dgn, rel=1e-12)
 
 
 def COARSE_GRID_TRANSMISSION():
@@ -244,7 +243,14 @@ def test_precomputed_path_lengths_give_the_same_images():
 
 
 def test_dose_record_says_the_dgn_table_is_our_own_monte_carlo():
-    record = simulate(slab(40.0), COARSE, "dm", ExposureSettings(mas=10.0, noise=False))[1]
+    settings = ExposureSettings(mas=10.0, noise=False)
+    record = simulate(slab(40.0), COARSE, "dm", settings)[1]
     prov = record["dosimetry"]["dgn_table_provenance"]
     assert "own Monte Carlo" in prov["origin"]
-    assert record["mean_glandular_dose_mgy"] > 0
+    # the dose those words are about: DgN(spectrum, 40 mm, 0 %) × the entrance air kerma
+    spectrum = beam_spectrum(COARSE, "dm", settings.bin_kev)
+    g = COARSE.geometry
+    top = g.source_to_detector_mm - g.breast_support_gap_mm - 40.0
+    esak = spectrum.air_kerma_ugy_per_mas(top) * 10.0 / 1000.0
+    dgn = spectral_dgn(spectrum.energies_kev, spectrum.fluence, 40.0, 0.0)
+    assert record["mean_glandular_dose_mgy"] == pytest.approx(dgn * esak, rel=1e-12)

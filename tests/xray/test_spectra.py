@@ -1,6 +1,5 @@
 """Tests for phantomgen.xray.spectra (SpekPy spectra, HVL, air kerma, rebinning)."""
 
-import importlib.util
 import math
 
 import numpy as np
@@ -19,13 +18,10 @@ from phantomgen.xray.spectra import (
     rebin_fluence,
 )
 
-_HAVE = all(importlib.util.find_spec(m) is not None for m in ("spekpy", "xraydb"))
-needs_spekpy = pytest.mark.skipif(not _HAVE, reason="needs the optional spekpy and xraydb")
-
 RH_K_EDGE_KEV = 23.22  # xraydb.xray_edge("Rh", "K") = 23220 eV
 
 
-# --- spec validation (no SpekPy needed) -------------------------------------------------------
+# --- spec validation (no SpekPy call) ----------------------------------------------------------
 
 
 def test_default_spec_is_the_w_rh_preset():
@@ -55,7 +51,6 @@ def test_bad_specs_name_problem_and_fix(kwargs, match):
         SpectrumSpec(**kwargs)
 
 
-@needs_spekpy
 def test_unknown_filter_material_is_a_clear_error():
     with pytest.raises(ValueError, match="does not know the filter material 'Unobtainium'"):
         make_spectrum(SpectrumSpec(filter_material="Unobtainium"))
@@ -71,7 +66,6 @@ def test_filters_maps_aliases_and_appends_air():
 # --- physics ----------------------------------------------------------------------------------
 
 
-@needs_spekpy
 def test_w_rh_28_hvl_realistic_and_methods_agree():
     # Published W/Rh 28 kVp, 50 µm Rh: ~0.45–0.55 mm Al (e.g. Dance et al. 2000, PMB 45:3225,
     # typical HVLs; the higher end includes the compression paddle).
@@ -84,7 +78,6 @@ def test_w_rh_28_hvl_realistic_and_methods_agree():
     assert 0.47 <= paddle.hvl_mm_al <= 0.56
 
 
-@needs_spekpy
 @pytest.mark.parametrize("name", sorted(PRESETS))
 def test_presets_build_and_hvls_agree(name):
     s = make_spectrum(PRESETS[name])
@@ -100,7 +93,6 @@ def test_presets_build_and_hvls_agree(name):
     assert abs(ratio - 1) < 0.04
 
 
-@needs_spekpy
 @pytest.mark.parametrize("kvp, bin_kev", [(28.0, 0.5), (28.3, 1.0), (35.0, 0.5)])
 def test_no_fluence_above_kvp(kvp, bin_kev):
     s = make_spectrum(SpectrumSpec(kvp=kvp, bin_kev=bin_kev))
@@ -108,7 +100,6 @@ def test_no_fluence_above_kvp(kvp, bin_kev):
     assert s.energies_kev[-1] + s.bin_kev / 2 == pytest.approx(kvp)
 
 
-@needs_spekpy
 def test_rh_k_edge_drop_in_w_rh():
     s = make_spectrum()
     e, f = s.energies_kev, s.fluence
@@ -121,14 +112,16 @@ def test_rh_k_edge_drop_in_w_rh():
     assert f[(e > 23.2) & (e < 24.2)].mean() > 0.8 * f[(e > 22.2) & (e < 23.2)].mean()
 
 
-@needs_spekpy
 def test_mean_energy_increases_with_kvp():
+    import spekpy
+
     means = [make_spectrum(SpectrumSpec(kvp=k)).mean_energy_kev for k in (24, 28, 32, 36)]
     assert np.all(np.diff(means) > 0)
-    assert 15.0 < means[1] < 22.0
+    # the fluence-weighted mean energy of SpekPy's own spectrum (18.64 keV at 28 kVp)
+    sp = spekpy.Spek(kvp=28.0, th=12.0, targ="W", dk=0.5).filter("Rh", 0.05).filter("Be", 0.5)
+    assert means[1] == pytest.approx(sp.get_emean(), rel=1e-9)
 
 
-@needs_spekpy
 def test_cached_deterministic_and_read_only():
     a = make_spectrum(SpectrumSpec())
     b = make_spectrum(SpectrumSpec())
@@ -140,7 +133,6 @@ def test_cached_deterministic_and_read_only():
         a.fluence[0] = 1.0
 
 
-@needs_spekpy
 def test_units_photons_per_mm2_at_1m():
     spec = SpectrumSpec()
     import spekpy
@@ -154,7 +146,6 @@ def test_units_photons_per_mm2_at_1m():
 # --- distance, kerma, rebinning ----------------------------------------------------------------
 
 
-@needs_spekpy
 def test_inverse_square():
     s = make_spectrum()
     near = s.at_distance(650.0)
@@ -183,7 +174,6 @@ def _rebin_slow(e, f, w, new_w):
     return lo0 + new_w * (np.arange(m) + 0.5), out
 
 
-@needs_spekpy
 @pytest.mark.parametrize("new_bin", [0.5, 0.75, 1.0, 2.5])
 def test_rebin_preserves_total_and_matches_reference(new_bin):
     s = make_spectrum()
@@ -196,7 +186,6 @@ def test_rebin_preserves_total_and_matches_reference(new_bin):
     np.testing.assert_array_equal(s.fluence, before)  # input untouched
 
 
-@needs_spekpy
 def test_rebin_spectrum_half_to_one_kev():
     s = make_spectrum()
     r = s.rebin(1.0)
@@ -221,7 +210,6 @@ def test_muen_air_reproduces_nist_nodes_and_checks_range():
         muen_rho_air([0.5])
 
 
-@needs_spekpy
 def test_hvl_monoenergetic_is_ln2_over_mu():
     mu = spectra._mu_al_per_mm([20.0])
     hvl = hvl_from_fluence([20.0], [1.0])
