@@ -13,6 +13,17 @@ class UsageError(PhantomgenError):
     """Options that do not fit together (or a value argparse cannot check)."""
 
 
+def _seed(text: str) -> int:
+    """A seed for numpy's generators: an integer >= 0 (argparse reports anything else)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"a seed is an integer >= 0, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"a seed is an integer >= 0, got {value}")
+    return value
+
+
 def _progress_bar():
     from tqdm import tqdm
 
@@ -346,6 +357,8 @@ def cmd_templates(args) -> int:
             "templates add needs --templates DIR (your library; it starts as a copy of the "
             "shipped one)"
         )
+    if args.name is not None and not args.name.strip():
+        raise UsageError("--name is empty; give a template name or leave --name out")
     library = Path(args.templates)
     if (library / "library.json").is_file():
         tpl = add_template(args.subject, library, name=args.name, replace=args.replace)
@@ -455,8 +468,16 @@ def cmd_segment(args) -> int:
 
 def cmd_validate(args) -> int:
     from phantomgen.core.folder import read_phantom
+    from phantomgen.xray.materials import load_materials
 
     phantom = read_phantom(args.phantom)
+    table = load_materials()
+    unknown = sorted({s.material for s in phantom.surfaces} - set(table))
+    if unknown:
+        raise UsageError(
+            f"{args.phantom}: material(s) {unknown} are not in the materials table "
+            f"({', '.join(sorted(table))}); imaging would refuse this phantom"
+        )
     for s in phantom.surfaces:
         print(f"{s.name}: {len(s.faces)} faces, {s.volume_mm3 / 1000:.1f} mL, ok")
     return 0
@@ -495,7 +516,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
 
     s = sub.add_parser("synth", help="synthesize a pendant breast subject with known truth")
-    s.add_argument("--seed", type=int, required=True)
+    s.add_argument("--seed", type=_seed, required=True)
     s.add_argument("--out", required=True, help="output phantom folder")
     s.add_argument("--voxel", type=float, default=0.5, help="voxel size, mm (default 0.5)")
     s.add_argument("--volume", type=float, default=None, help="breast volume, mL (default: drawn)")
@@ -550,7 +571,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     r.add_argument(
         "--seed",
-        type=int,
+        type=_seed,
         default=None,
         help="draws the shape (template) or texture (synthetic) and seeds the image noise "
         "(default: the mean shape, noise seed 0)",
@@ -603,7 +624,7 @@ def build_parser() -> argparse.ArgumentParser:
     o.add_argument("--template", action="append", help="restrict to this template (repeatable)")
     o.add_argument("--blend", type=int, default=1, help="templates blended (default 1)")
     o.add_argument("--voxel", type=float, default=1.0, help="voxel size, mm (default 1)")
-    o.add_argument("--seed", type=int, required=True)
+    o.add_argument("--seed", type=_seed, required=True)
     o.add_argument("--out", required=True, help="output phantom folder")
     o.set_defaults(func=cmd_morph)
 
@@ -628,7 +649,7 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument(
         "--mas", type=float, default=None, help="tube load (default: automatic exposure)"
     )
-    m.add_argument("--seed", type=int, default=0, help="noise seed")
+    m.add_argument("--seed", type=_seed, default=0, help="noise seed")
     m.add_argument("--laterality", choices=["L", "R"], default="L")
     m.add_argument("--no-noise", action="store_true", help="expected image, no noise")
     m.add_argument("--no-scatter", action="store_true", help="primary only")
@@ -643,7 +664,7 @@ def build_parser() -> argparse.ArgumentParser:
     t = sub.add_parser("ct", help="simulated breast CT of a subject with a label volume")
     t.add_argument("subject", help="subject folder (phantom.json + labels.nrrd)")
     t.add_argument("--out", required=True, help="output volume (.nrrd, .nii, .nii.gz, .mha)")
-    t.add_argument("--seed", type=int, default=0, help="noise seed")
+    t.add_argument("--seed", type=_seed, default=0, help="noise seed")
     t.set_defaults(func=cmd_ct)
 
     g = sub.add_parser("segment", help="segment a breast CT into a subject (the seed's pipeline)")
@@ -659,40 +680,81 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _output(args) -> tuple[Path, str] | None:
-    """The command's output path and whether it is a folder or a file (``None``: none)."""
+#: Each command's input paths (argument names), which its output must not replace.
+_INPUTS = {
+    "compress": ("phantom",),
+    "compare": ("phantom",),
+    "image": ("phantom",),
+    "project": ("mesh", "geometry"),
+    "ct": ("subject",),
+    "segment": ("ct", "truth"),
+    "analyze": ("image",),
+    "templates": ("subject",),
+}
+
+
+def _output(args) -> tuple[Path, str, str] | None:
+    """(path, kind, option) of the command's output; kind is "file", "folder", "run" or
+    "library" (``None``: the command writes nothing)."""
     if args.command == "project":
-        return Path(args.path_length), "file"
+        return Path(args.path_length), "file", "--path-length"
     if args.command == "ct":
-        return Path(args.out), "file"
+        return Path(args.out), "file", "--out"
     if args.command == "templates":
-        adding = args.action == "add" and args.templates
-        return (Path(args.templates), "library") if adding else None
+        adding = args.action == "add" and args.templates is not None
+        return (Path(args.templates), "library", "--templates") if adding else None
     if args.command == "analyze":
         out = args.out or str(Path(args.image).with_suffix("")) + "_analysis"
-        return Path(out), "folder"
+        return Path(out), "folder", "--out"
     out = getattr(args, "out", None)
-    return None if out is None else (Path(out), "folder")
+    if out is None:
+        return None
+    return Path(out), "run" if args.command == "run" else "folder", "--out"
+
+
+def _check_output(args, path: Path, kind: str, option: str) -> None:
+    """Refuse an output that cannot be written, or that would replace one of the inputs."""
+    from phantomgen.core.atomic import RUN_MARKER, check_output_file, check_output_folder
+
+    raw = getattr(args, option.lstrip("-").replace("-", "_"), None)
+    if raw is not None and not str(raw).strip():
+        raise UsageError(f"{option} is empty; give an output path")
+    target = path.resolve()
+    for name in _INPUTS.get(args.command, ()):
+        given = getattr(args, name, None)
+        if not given:
+            continue
+        source = Path(given).resolve()
+        if target == source or source in target.parents or target in source.parents:
+            raise UsageError(
+                f"{option} {path} would overwrite the input {given}; give another output path"
+            )
+    if kind == "file":
+        check_output_file(path)
+    else:
+        check_output_folder(path)
+    if kind == "run" and path.is_dir() and any(path.iterdir()):
+        if not ((path / RUN_MARKER).exists() or (path / "run.json").exists()):
+            raise UsageError(
+                f"--out {path}: holds phantomgen output that is not a run folder (no run.json); "
+                "give a new folder for the run"
+            )
 
 
 def main(argv: list[str] | None = None) -> int:
     """Run one command. A named problem (:class:`PhantomgenError`) is one line on stderr and
     exit code 2; so is an operating-system refusal (a full disk, a permission); anything
     else is a bug and keeps its traceback."""
-    from phantomgen.core.atomic import check_output_file, check_output_folder, output_lock
+    from phantomgen.core.atomic import output_lock
 
     args = build_parser().parse_args(argv)
     try:
         output = _output(args)
         if output is None:
             return args.func(args)
-        path, kind = output
-        # found in a second, not after minutes of work; the lock refuses a second writer
-        if kind == "file":
-            check_output_file(path)
-        elif kind == "folder":
-            check_output_folder(path)
-        with output_lock(path):
+        path, kind, option = output
+        _check_output(args, path, kind, option)  # in a second, not after minutes of work
+        with output_lock(path):  # a second writer of the same output is refused
             return args.func(args)
     except PhantomgenError as exc:
         print(f"phantomgen {args.command}: error: {exc}", file=sys.stderr)

@@ -318,19 +318,9 @@ def read_subject(folder: str | Path) -> SurfacePhantom:
     """
     folder = Path(folder)
     try:
-        return read_phantom(folder, validate=False)
+        return read_phantom(folder, validate=False, require_surfaces=False)
     except PhantomFormatError as exc:
-        meta = folder / "phantom.json"
-        if not meta.is_file():
-            raise TemplateError(f"{folder}: not a phantom folder (no phantom.json)") from exc
-        doc = json.loads(meta.read_text())
-        entry = doc.get("label_volume")
-        if not entry or doc.get("surfaces"):
-            raise TemplateError(f"{folder}: {exc}") from exc
-        from phantomgen.core.folder import _read_labels
-
-        labels = _read_labels(folder / entry["file"], entry)
-        return SurfacePhantom((), labels, doc.get("provenance", {}))
+        raise TemplateError(f"{folder}: not a readable subject ({exc})") from exc
 
 
 def load_library(folder: str | Path | None = None) -> TemplateLibrary:
@@ -349,7 +339,17 @@ def load_library(folder: str | Path | None = None) -> TemplateLibrary:
             f"{folder}: not a template library (no library.json); build one with "
             "tools/build_templates.py or point --templates at one"
         )
-    doc = json.loads(index.read_text())
+    try:
+        doc = json.loads(index.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise TemplateError(f"{index}: not valid JSON ({exc})") from exc
+    if not isinstance(doc, dict):
+        raise TemplateError(f"{index}: must be a JSON object, got a {type(doc).__name__}")
+    if not isinstance(doc.get("templates", []), list) or not all(
+        isinstance(n, str) and n and "/" not in n and not n.startswith(".")
+        for n in doc.get("templates", [])
+    ):
+        raise TemplateError(f"{index}: 'templates' must be a list of template folder names")
     if doc.get("format") != LIBRARY_FORMAT:
         raise TemplateError(f"{index}: format {doc.get('format')!r}, expected {LIBRARY_FORMAT!r}")
     ref_v, ref_f = read_mesh(folder / doc.get("reference", "reference.ply"))
@@ -357,10 +357,12 @@ def load_library(folder: str | Path | None = None) -> TemplateLibrary:
     for name in doc.get("templates", []):
         tdir = folder / name
         try:
-            metadata = json.loads((tdir / "template.json").read_text())
-            corr = np.load(tdir / "correspondence.npy")
-        except (OSError, ValueError) as exc:
+            metadata = json.loads((tdir / "template.json").read_text(encoding="utf-8"))
+            corr = np.load(tdir / "correspondence.npy", allow_pickle=False)
+        except (OSError, ValueError, EOFError) as exc:
             raise TemplateError(f"{tdir}: cannot read the template ({exc})") from exc
+        if not isinstance(metadata, dict):
+            raise TemplateError(f"{tdir / 'template.json'}: must be a JSON object")
         if corr.shape != ref_v.shape or not np.all(np.isfinite(corr)):
             raise TemplateError(
                 f"{tdir / 'correspondence.npy'}: shape {corr.shape} does not match the "

@@ -815,6 +815,28 @@ def load_image(path) -> tuple[np.ndarray, float | None]:
     if not path.is_file():
         raise RealismError(f"no such image file: {path}")
     suffix = path.suffix.lower()
+    try:
+        img, pixel_mm = _read_image(path, suffix)
+    except RealismError:
+        raise
+    except ImportError:
+        raise
+    except Exception as exc:  # numpy, Pillow and pydicom raise many types for a bad file
+        raise RealismError(
+            f"{path}: cannot read it as a {suffix or 'suffix-less'} image "
+            f"({type(exc).__name__}: {exc}); is the file complete and in that format?"
+        ) from exc
+    img = np.asarray(img)
+    if img.ndim == 3 and 1 in img.shape:
+        img = img.squeeze()
+    if img.ndim != 2:
+        raise RealismError(f"{path.name}: expected a 2-D image, got shape {img.shape}")
+    if not np.issubdtype(img.dtype, np.number) or np.issubdtype(img.dtype, np.complexfloating):
+        raise RealismError(f"{path.name}: pixel type {img.dtype} is not real numeric")
+    return img.astype(np.float64), pixel_mm
+
+
+def _read_image(path: Path, suffix: str) -> tuple[np.ndarray, float | None]:
     pixel_mm = None
     if suffix == ".npy":
         img = np.load(path, allow_pickle=False)
@@ -845,14 +867,7 @@ def load_image(path) -> tuple[np.ndarray, float | None]:
             f"unsupported image type {suffix!r} for {path.name}; use one of "
             + ", ".join(_IMAGE_SUFFIXES)
         )
-    img = np.asarray(img)
-    if img.ndim == 3 and 1 in img.shape:
-        img = img.squeeze()
-    if img.ndim != 2:
-        raise RealismError(f"{path.name}: expected a 2-D image, got shape {img.shape}")
-    if not np.issubdtype(img.dtype, np.number) or np.issubdtype(img.dtype, np.complexfloating):
-        raise RealismError(f"{path.name}: pixel type {img.dtype} is not real numeric")
-    return img.astype(np.float64), pixel_mm
+    return img, pixel_mm
 
 
 def analyze_file(path, pixel_mm: float | None = None, out_dir=None, **kwargs) -> dict:
@@ -877,12 +892,18 @@ def analyze_file(path, pixel_mm: float | None = None, out_dir=None, **kwargs) ->
     """
     img, file_mm = load_image(path)
     if pixel_mm is not None:
-        mm, source = _positive_float(pixel_mm, "pixel_mm"), "argument"
+        mm, source = _positive_float(pixel_mm, "pixel_mm (--pixel-mm)"), "argument"
     elif file_mm is not None:
         mm, source = file_mm, "file"
     else:
         raise RealismError(
             f"{Path(path).name} carries no pixel spacing; give it with --pixel-mm (e.g. 0.085)"
+        )
+    lo, hi = PIXEL_MM_RANGE
+    if not lo <= mm <= hi:
+        raise RealismError(
+            f"pixel pitch {mm:g} mm ({'--pixel-mm' if source == 'argument' else 'from the file'})"
+            f" is outside {lo:g}-{hi:g} mm (mammography detectors: 0.05-0.2 mm); is it in mm?"
         )
     res = analyze(img, mm, **kwargs)
     doc = {"image": str(path), "pixel_mm_source": source, **res.to_dict()}
@@ -954,6 +975,10 @@ def _positive_int(v, name: str, minimum: int = 1) -> int:
     return iv
 
 
+#: Pixel pitches (mm) analyze_file accepts: a whole image binned to 2 mm still holds ROIs.
+PIXEL_MM_RANGE = (0.005, 2.0)
+
+
 def _positive_float(v, name: str) -> float:
     try:
         fv = float(v)
@@ -971,6 +996,10 @@ def _as_image(image) -> np.ndarray:
     bad = ~np.isfinite(img)
     if bad.any():
         raise RealismError(f"image has {int(bad.sum())} non-finite pixels (NaN or inf)")
+    if img.size and img.min() == img.max():
+        raise RealismError(
+            f"image is constant (every pixel {img.flat[0]:g}): it has no texture to analyze"
+        )
     return img
 
 

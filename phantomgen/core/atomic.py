@@ -27,6 +27,7 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
     umask), not the owner-only 0600 of the temporary file.
     """
     path = Path(path)
+    _refuse_special(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
@@ -165,12 +166,26 @@ def check_output_folder(path: str | Path) -> Path:
 
 
 def check_output_file(path: str | Path) -> Path:
-    """Refuse, before any work, a file output whose path is a folder or not writable."""
+    """Refuse, before any work, a file output whose path is a folder, a device or not
+    writable."""
     path = Path(path)
     if path.is_dir():
         raise OutputError(f"{path}: is a folder; give a file path")
+    _refuse_special(path)
     _check_writable_parent(path)
     return path
+
+
+def _refuse_special(path: Path) -> None:
+    """A rename over a device, pipe or socket would replace it (as root, /dev/null too)."""
+    import stat
+
+    try:
+        mode = os.stat(path).st_mode
+    except (FileNotFoundError, NotADirectoryError):
+        return
+    if not (stat.S_ISREG(mode) or stat.S_ISDIR(mode)):
+        raise OutputError(f"{path}: is a device, pipe or socket, not a file; give a file path")
 
 
 def _check_writable_parent(path: Path) -> None:

@@ -217,7 +217,9 @@ def write_files(folder: Path, files: Mapping[str, bytes | dict]) -> None:
         path.write_bytes(data)
 
 
-def read_phantom(path: str | Path, validate: bool = True) -> SurfacePhantom:
+def read_phantom(
+    path: str | Path, validate: bool = True, require_surfaces: bool = True
+) -> SurfacePhantom:
     """Read a phantom folder (or its ``phantom.json``).
 
     Parameters
@@ -228,6 +230,9 @@ def read_phantom(path: str | Path, validate: bool = True) -> SurfacePhantom:
         Check every surface (closed, manifold, outward, not self-intersecting)
         and the nesting (children inside parents).  A failure raises
         :class:`PhantomFormatError` naming the file, the surface and the problem.
+    require_surfaces : bool
+        A folder that lists no surface is an error unless this is False (a segmented
+        subject may hold only its label volume).
     """
     path = Path(path)
     meta = path / "phantom.json" if path.is_dir() else path
@@ -287,8 +292,6 @@ def read_phantom(path: str | Path, validate: bool = True) -> SurfacePhantom:
             surfaces.append(Surface(name, v, f, material, e.get("parent")))
         except PhantomFormatError as exc:
             raise PhantomFormatError(f"{folder / fname}: {exc}") from exc
-    if not surfaces:
-        raise PhantomFormatError(f"{meta}: lists no surfaces")
     label_volume = None
     le = doc.get("label_volume")
     if le:
@@ -298,6 +301,8 @@ def read_phantom(path: str | Path, validate: bool = True) -> SurfacePhantom:
                 "'origin_mm_zyx' (or null)"
             )
         label_volume = _read_labels(folder / le["file"], le)
+    if not surfaces and require_surfaces:
+        raise PhantomFormatError(f"{meta}: lists no surfaces")
     provenance = doc.get("provenance", {})
     if not isinstance(provenance, dict):
         raise PhantomFormatError(f"{meta}: 'provenance' must be an object")
@@ -350,12 +355,23 @@ def _read_labels(path: Path, entry: dict) -> LabelVolume:
         raise PhantomFormatError(
             f"{path}: label_volume 'labels' must map integer labels to names ({exc})"
         ) from exc
+    names = names or dict(SEED_LABELS)
+    if data.dtype == np.uint8:  # a histogram, not a sort, of a large volume
+        present = np.flatnonzero(np.bincount(data.ravel(), minlength=256))
+    else:
+        present = np.unique(data)
+    unknown = [int(v) for v in present if int(v) not in names]
+    if unknown:
+        raise PhantomFormatError(
+            f"{path}: label values {unknown[:5]} are not in the label table "
+            f"{dict(sorted(names.items()))}; fix the volume or the 'labels' entry of phantom.json"
+        )
     try:
         return LabelVolume(
             np.ascontiguousarray(data.transpose(2, 1, 0)),
             geometry["spacing_mm_zyx"],
             geometry["origin_mm_zyx"],
-            names or dict(SEED_LABELS),
+            names,
         )
     except PhantomFormatError as exc:
         raise PhantomFormatError(f"{path}: {exc}") from exc

@@ -255,6 +255,9 @@ class View:
         missing = [k for k in _KEYS if k not in doc]
         if missing:
             raise GeometryError(f"view lacks {missing}; needs {list(_KEYS)}")
+        unknown = [k for k in doc if k not in _KEYS]
+        if unknown:  # a misspelt key would otherwise be ignored without a word
+            raise GeometryError(f"view has unknown keys {unknown}; its keys are {list(_KEYS)}")
         return cls(**{k: doc[k] for k in _KEYS})
 
 

@@ -610,6 +610,10 @@ def surface_problems(vertices: np.ndarray, faces: np.ndarray) -> list[str]:
 # --------------------------------------------------------------------------- before use
 
 
+#: Coordinates beyond 100 m are a unit error, and their squares overflow the checks' float64.
+MAX_COORDINATE_MM = 1e5
+
+
 def mesh_arrays(vertices, faces, what: str = "mesh") -> tuple[np.ndarray, np.ndarray]:
     """Float64 (n, 3) vertices and int64 (m, 3) faces, or a :class:`MeshCheckError` naming why not.
 
@@ -647,6 +651,12 @@ def mesh_arrays(vertices, faces, what: str = "mesh") -> tuple[np.ndarray, np.nda
         raise MeshCheckError(
             f"{what}: vertex {k} is {kind}: {_fmt_point(v[k])} ({len(bad)} of {len(v)} "
             "vertices are not finite); fix or remove them"
+        )
+    far = np.flatnonzero((np.abs(v) > MAX_COORDINATE_MM).any(axis=1))
+    if len(far):
+        raise MeshCheckError(
+            f"{what}: vertex {far[0]} is at {_fmt_point(v[far[0]])}, beyond ±{MAX_COORDINATE_MM:g}"
+            f" mm ({len(far)} of {len(v)} vertices); phantoms are in mm — is the mesh in µm?"
         )
     if f.dtype.kind == "f":
         frac = np.flatnonzero(~(np.isfinite(f) & (f == np.round(f))).all(axis=1))

@@ -139,6 +139,9 @@ class CTVolume:
 def _sitk():
     import SimpleITK as sitk
 
+    # ITK prints its own warnings to stderr (an empty DICOM folder, a missing tag); every
+    # problem that matters is raised here as a CTFormatError in one line instead
+    sitk.ProcessObject.SetGlobalWarningDisplay(False)
     return sitk
 
 

@@ -114,7 +114,11 @@ class ExposureSettings:
             # Clinical DM and DBT exposures are 20–300 mAs and a mammography tube delivers
             # at most ~600 mAs per exposure; 1000 mAs leaves room for that and refuses typos
             # (a µAs value, a missing decimal point) that would only saturate the detector.
-            _check_setting("mas", self.mas, 0.0, MAX_MAS, "mAs (--mas; omit it for AEC)")
+            # Below 0.1 mAs (a tube's shortest exposures give ~0.5–4 mAs) an image is
+            # quantum noise only, so a tiny value is a unit slip, not a low-dose study.
+            _check_setting(
+                "mas", self.mas, MIN_MAS, MAX_MAS, "mAs (--mas; omit it for AEC)", lo_open=False
+            )
         # An AEC target of 1–10000 µGy at the detector spans every clinical calibration
         # (~100–300 µGy behind the breast).
         _check_setting("aec_detector_kerma_ugy", self.aec_detector_kerma_ugy, 0.0, 1e4, "µGy")
@@ -134,7 +138,8 @@ class ExposureSettings:
             )
 
 
-#: Largest tube load accepted, mAs (see :class:`ExposureSettings`).
+#: Smallest and largest tube load accepted, mAs (see :class:`ExposureSettings`).
+MIN_MAS = 0.1
 MAX_MAS = 1000.0
 
 

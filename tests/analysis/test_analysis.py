@@ -147,12 +147,16 @@ def test_noise_limited_band_edge_on_an_analytic_spectrum():
 def test_noise_limited_fit_recovers_beta_under_white_noise():
     img = power_law_texture((600, 600), 3.0, 0.17, seed=3)
     rng = np.random.default_rng(4)
-    noisy = img + rng.normal(0.0, 0.35 * img.std(), img.shape)
+    sigma = 0.35 * img.std()
+    noisy = img + rng.normal(0.0, sigma, img.shape)
     mask = np.ones(img.shape, bool)
     clean = analyze(img, 0.17, breast_mask=mask, n_rois=6, noise_limited=False)
     cut = analyze(noisy, 0.17, breast_mask=mask, n_rois=6)
     full = analyze(noisy, 0.17, breast_mask=mask, n_rois=6, noise_limited=False)
-    assert cut.fit_band[1] < 1.0 and cut.noise_floor > 0
+    assert cut.fit_band[1] < 1.0
+    # the floor is the added white noise's flat power σ² Δx² (any window, as above); measured
+    # 6 % above it: the top band still holds a little of the f^-3 anatomy
+    assert cut.noise_floor == pytest.approx(sigma**2 * 0.17**2, rel=0.1)
     # Noise flattens the fit; cutting the band at anatomy = noise removes part of the bias (the
     # rings just below the edge still hold up to as much noise as anatomy).
     bias_cut = clean.beta_mean_spectrum - cut.beta_mean_spectrum
@@ -315,7 +319,6 @@ def test_dicom_without_pydicom_fails_at_use(tmp_path, monkeypatch):
 
 
 def test_analyze_file_writes_json_and_png(tmp_path):
-    pytest.importorskip("matplotlib")
     mask = half_disc_mask()
     img = np.where(mask, 1000 + 50 * power_law_texture(mask.shape, 3.0, PX, seed=2), 0)
     np.save(tmp_path / "mammo.npy", img)
@@ -324,7 +327,11 @@ def test_analyze_file_writes_json_and_png(tmp_path):
     doc = analyze_file(
         tmp_path / "mammo.npy", pixel_mm=PX, out_dir=tmp_path / "out", n_rois=3, roi_size=100
     )
-    assert (tmp_path / "out" / "analysis.png").stat().st_size > 1000
+    png = (tmp_path / "out" / "analysis.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 1000
+    # the texture's β is 3 by construction: measured 2.91 from 3 ROIs of 100 px
+    # (test_recovers_beta_of_power_law_texture: ±0.15 from 10 ROIs of 150 px)
+    assert doc["beta"] == pytest.approx(3.0, abs=0.2)
     saved = json.loads((tmp_path / "out" / "analysis.json").read_text())
     assert saved["beta"] == pytest.approx(doc["beta"])
     assert saved["pixel_mm_source"] == "argument" and saved["n_rois"] == 3

@@ -2,6 +2,10 @@
 prescribed displacement and by rigid-plate contact), Newton's quadratic rate, near-zero
 volume change, setup errors, failure checkpoints and VTU output."""
 
+import importlib.util
+import platform
+
+import meshio
 import numpy as np
 import pytest
 from scipy.optimize import brentq
@@ -10,6 +14,14 @@ from fem import FEMError, NeoHookean, Problem, RigidPlane, TetMesh, load_state, 
 from fem.mesh import box_mesh, half_ellipsoid_mesh, orient
 
 E_KPA, H = 5.0, 10.0
+
+#: pypardiso is a default dependency on these machines only (pyproject.toml's marker);
+#: elsewhere it comes with the optional ``fast`` extra.
+PARDISO_MACHINES = ("x86_64", "AMD64")
+needs_pardiso = pytest.mark.skipif(
+    platform.machine() not in PARDISO_MACHINES,
+    reason=f"pypardiso is a default dependency on {'/'.join(PARDISO_MACHINES)} only",
+)
 
 
 def closed_form(nu, s):
@@ -252,7 +264,6 @@ def test_failed_solve_saves_last_converged_state(tmp_path):
 
 
 def test_vtu_output(tmp_path):
-    meshio = pytest.importorskip("meshio")
     mesh = box_mesh((2, 2, 2), size=(H, H, H))
     X = mesh.nodes
     planes = [RigidPlane((0, 0, 0), (0, 0, 1)), RigidPlane((0, 0, H), (0, 0, -1), (0, 0, -2.0))]
@@ -286,13 +297,14 @@ def test_linear_solvers_agree():
     np.testing.assert_allclose(
         solve(pr, steps=1, linear="cg").displacement, ref, atol=1e-6 * np.abs(ref).max()
     )
-    try:
-        import pypardiso  # noqa: F401
-    except Exception:
-        return
-    np.testing.assert_allclose(
-        solve(pr, steps=1, linear="pardiso").displacement, ref, atol=1e-8 * np.abs(ref).max()
-    )
+    if platform.machine() in PARDISO_MACHINES or importlib.util.find_spec("pypardiso"):
+        # a default dependency here (or installed with the fast extra): it must agree
+        np.testing.assert_allclose(
+            solve(pr, steps=1, linear="pardiso").displacement, ref, atol=1e-8 * np.abs(ref).max()
+        )
+    else:  # not installed: asking for it is a clear error that names the fix
+        with pytest.raises(FEMError, match=r"needs pypardiso: pip install 'phantomgen\[fast\]'"):
+            solve(pr, steps=1, linear="pardiso")
 
 
 def test_gmres_against_dense_solve():
@@ -315,8 +327,8 @@ def test_gmres_against_dense_solve():
     assert np.linalg.norm(A @ x1 - b) > 1e-6 * np.linalg.norm(b)
 
 
+@needs_pardiso
 def test_pardiso_reuses_factorizations_with_the_same_answer():
-    pytest.importorskip("pypardiso")
     pr = pushed_cube([2e-4, 0.0, -3e-4])
     r = solve(pr, steps=2, linear="pardiso")
     its = sum(e["iterations"] for e in r.history)
@@ -346,7 +358,6 @@ def test_history_forces_and_stop_callback():
 
 
 def test_vtu_extra_cell_data(tmp_path):
-    meshio = pytest.importorskip("meshio")
     mesh = box_mesh((1, 1, 1), size=(H, H, H))
     write_vtu(tmp_path / "m.vtu", mesh, extra_cell_data={"fraction": np.arange(mesh.n_tets)})
     back = meshio.read(tmp_path / "m.vtu")

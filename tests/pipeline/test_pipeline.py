@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from phantomgen.core.geometry import SystemGeometry
+from phantomgen.core.geometry import SystemGeometry, View
 from phantomgen.pipeline.run import RunConfig, run
 from phantomgen.xray.project import path_lengths
 from phantomgen.xray.systems import ImagingSystem
@@ -43,7 +43,20 @@ def test_run_writes_everything_and_resumes(tmp_path, nested_phantom, config):
         assert meta["surfaces"] == ["breast", "interior", "fgt25"]
         cc_breast = z["breast"].copy()
     assert cc_breast.dtype == np.float32
-    assert cc_breast.max() > 35.0  # about the compressed thickness, slightly oblique rays
+    # Closed form: the simple model maps the (60, 50, 40) mm ellipsoid centred at x = 60 to
+    # one of semi-axes (60/√r, 50/√r, 40 r), r = 40/80, centre x = 60/√r; its longest chord
+    # along the DM view's pixel rays is 40.37 mm (rays ~8° oblique). The tessellated
+    # surface lies inside the ellipsoid: measured 6e-4 short, within 2e-3 as in test_project.
+    r = 40.0 / 80.0
+    axes = np.array([60.0 / np.sqrt(r), 50.0 / np.sqrt(r), 40.0 * r])
+    centre = np.array([60.0 / np.sqrt(r), 0.0, 0.0])
+    view = View.from_dict(meta["view"])
+    s = (np.array(view.source_mm) - centre) / axes
+    d = (view.pixel_centres() - centre) / axes - s
+    d /= np.linalg.norm(d, axis=-1, keepdims=True)
+    disc = (d @ s) ** 2 - (s @ s - 1)
+    chord = 2 * np.sqrt(np.maximum(disc, 0)) * np.linalg.norm(d * axes, axis=-1)
+    assert cc_breast.max() == pytest.approx(chord.max(), rel=2e-3)
 
     assert (tmp_path / "images" / "dm_for_processing.dcm").is_file()
     assert (tmp_path / "images" / "dm.png").is_file()
@@ -80,15 +93,33 @@ def test_same_inputs_same_bytes(tmp_path, nested_phantom, config):
         assert files
         for name in files:
             a, b = ((tmp_path / d / name).read_bytes() for d in "ab")
-            if name.suffix == ".json":  # records: equal but for their wall times
-                a, b = ({**json.loads(x), "wall_time_s": 0} for x in (a, b))
+            if name.suffix == ".json":  # records: every time in one "timings" block
+                a, b = (_untimed(json.loads(x)) for x in (a, b))
             assert a == b, name
+    a, b = (_untimed(json.loads((tmp_path / d / "run.json").read_text())) for d in "ab")
+    assert a == b
+
+
+def _untimed(record: dict) -> dict:
+    """A record without its top-level ``timings``; no other key may hold a time."""
+    assert not _time_keys(record, top=True), _time_keys(record, top=True)
+    return {k: v for k, v in record.items() if k != "timings"}
+
+
+def _time_keys(doc, top=False) -> list[str]:
+    if isinstance(doc, dict):
+        found = [k for k in doc if k.endswith("time_s") or (k == "timings" and not top)]
+        return found + [
+            k2 for k, v in doc.items() if not (top and k == "timings") for k2 in _time_keys(v)
+        ]
+    if isinstance(doc, list):
+        return [k for v in doc for k in _time_keys(v)]
+    return []
 
 
 def test_projection_matches_direct_call(tmp_path, nested_phantom, config):
     doc = run(tmp_path, lambda: nested_phantom, {"kind": "test"}, config)
     from phantomgen.core.folder import read_phantom
-    from phantomgen.core.geometry import View
 
     compressed = read_phantom(tmp_path / "compressed")
     with np.load(tmp_path / "projections" / "dbt_00.npz") as z:
@@ -138,11 +169,27 @@ def test_bad_settings_are_named():
         RunConfig(view="ml")
 
 
+def _uncoupled_closed_form(s, mu, kappa):
+    """Lateral stretch t and nominal stress P (kPa) of the uncoupled neo-Hookean between
+    frictionless plates: F = diag(t, t, s), ∂W/∂t = 0, P = ∂W/∂s."""
+    from scipy.optimize import brentq
+
+    def d_w(t):
+        j, i1 = t * t * s, 2 * t * t + s * s
+        dt = mu / 2 * (-4 / 3 * j ** (-5 / 3) * t * s * i1 + 4 * t * j ** (-2 / 3))
+        ds = mu / 2 * (-2 / 3 * j ** (-5 / 3) * t * t * i1 + 2 * s * j ** (-2 / 3))
+        return dt + kappa * (j - 1) * 2 * t * s, ds + kappa * (j - 1) * t * t
+
+    t = brentq(lambda t: d_w(t)[0], 1.0, 3.0, xtol=1e-14)
+    return t, d_w(t)[1]
+
+
 @pytest.mark.slow
 def test_fe_is_the_default_and_resumes(tmp_path):
     import trimesh
 
     from phantomgen.compress.fe import FEOptions
+    from phantomgen.compress.tissue_mechanics import load_mechanics
     from phantomgen.core.phantom import Surface, SurfacePhantom
 
     m = trimesh.creation.box(extents=(50.0, 50.0, 50.0)).subdivide().subdivide()
@@ -160,7 +207,14 @@ def test_fe_is_the_default_and_resumes(tmp_path):
     doc = run(tmp_path, lambda: box, {"kind": "test"}, cfg)
     state = doc["compression"]["state"]
     assert state["model"] == "fe" and state["thickness_mm"] == 40.0
-    assert state["force_n"] > 0 and state["contact_area_mm2"] > 0
+    # One tissue between frictionless plates, the wall sliding: homogeneous F = diag(t, t, s),
+    # s = 40/50, of the shipped uncoupled law W = μ/2 (J^(-2/3) I₁ - 3) + κ/2 (J - 1)² with
+    # σ_xx = 0 (closed form; measured to 3e-11 in force, 1e-14 in area, asserted as in
+    # test_compress_fe's homogeneous box)
+    fat = load_mechanics().tissues["adipose"]
+    t, P = _uncoupled_closed_form(0.8, fat.mu_kpa, fat.kappa_kpa)
+    assert state["force_n"] == pytest.approx(-P * 50 * 50 / 1000, rel=2e-3)  # kPa mm² -> N
+    assert state["contact_area_mm2"] == pytest.approx((50 * t) ** 2, rel=1e-3)
     assert (tmp_path / "compressed" / "fe_mesh.vtu").is_file()
     mtime = (tmp_path / "compressed" / "compression.json").stat().st_mtime_ns
     run(tmp_path, lambda: box, {"kind": "test"}, cfg)  # FE reused

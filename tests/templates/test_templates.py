@@ -213,7 +213,13 @@ def test_library_metadata(library):
         md = t.metadata
         assert md["volume_ml"] == pytest.approx(vol, rel=0.03)
         assert md["glandular_fraction"] == pytest.approx(gf, abs=0.01)
-        assert 20 < md["nipple_distance_mm"] < 200
+        # brute force: the breast voxels' extent from the chest wall (61.5-100.5 mm here);
+        # measured 0.37-0.61 mm less (the smoothed surface's tip, the wall plane fitted at
+        # x = 0.36 mm): within one voxel
+        lab = t.labels
+        x = np.flatnonzero((lab.labels >= 1).any(axis=(0, 1)))
+        extent = (x.max() - x.min() + 1) * lab.spacing_mm[2]
+        assert md["nipple_distance_mm"] == pytest.approx(extent, abs=VOXEL)
         assert sum(md["fgt_level_fractions"]) == pytest.approx(1.0)
         assert md["registration"]["mean_distance_mm"] < 0.5
         assert t.correspondence.shape == library.reference_vertices.shape
