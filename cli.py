@@ -130,7 +130,7 @@ def cmd_compress(args) -> int:
         f"compressed to {r['thickness_reached_mm']:.2f} mm with {r['plate_force_N']:.1f} N "
         f"(mean contact pressure {r['mean_contact_pressure_kpa']:.2f} kPa, volume change "
         f"{r['mesh_volume_change']:.2e}, min J {r['min_J']:.3f}, {r['mesh']['n_tets']} tets, "
-        f"{r['wall_time_s']:.0f} s); wrote {args.out}"
+        f"{r['timings']['wall_time_s']:.0f} s); wrote {args.out}"
     )
     c = r["checks"]
     print(

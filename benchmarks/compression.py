@@ -69,7 +69,7 @@ def _summary(r: dict) -> dict:
         "inverted_elements",
         "max_principal_stretch",
         "newton_iterations",
-        "timing_s",
+        "timings",
     )
     out = {k: r[k] for k in keys}
     out["n_tets"] = r["mesh"]["n_tets"]

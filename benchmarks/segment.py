@@ -201,7 +201,7 @@ def main(argv=None):
     )
     t_grid = truth_on_grid(truth, found.shape, build["ct_spacing_mm"], build["ct_origin_mm"])
     ev = evaluate(found, t_grid)
-    timing = {k: v for k, v in rec["timing_s"].items() if k != "total"}
+    timing = {k: v for k, v in rec["timings"].items() if k != "total_s"}
     peak = w["peak_segmentation_mib"]
     peak_target = TARGET_BYTES / 2**20
     doc = {
@@ -211,7 +211,7 @@ def main(argv=None):
         "volume": build,
         "params": "SegmentParams() defaults" + ("" if args.surfaces else ", surfaces=False"),
         "timing_s": {
-            "segment_total": rec["timing_s"]["total"],
+            "segment_total": rec["timings"]["total_s"],
             "segment_wall": w["wall_s"],
             "steps": timing,
             "read_ct": w["read_s"],
@@ -228,7 +228,7 @@ def main(argv=None):
         "targets": {
             "time_s": TARGET_S,
             "peak_mib": peak_target,
-            "time_met": rec["timing_s"]["total"] <= TARGET_S,
+            "time_met": rec["timings"]["total_s"] <= TARGET_S,
             "memory_met": (peak if peak is not None else w["ru_maxrss_mib"]) <= peak_target,
         },
         "evaluation": {

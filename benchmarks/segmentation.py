@@ -113,7 +113,7 @@ def run_subject(name, volume_ml, gf, seed, overrides=None, ct_seed=1):
         "threshold_applied_median": sorted(rec["threshold_signal"]["applied"])[
             len(rec["threshold_signal"]["applied"]) // 2
         ],
-        "timing_s": {"synthesize": t_synth, "simulate_ct": t_ct, **rec["timing_s"]},
+        "timing_s": {"synthesize": t_synth, "simulate_ct": t_ct, **rec["timings"]},
     }
 
 

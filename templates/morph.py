@@ -26,6 +26,7 @@
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -52,10 +53,21 @@ SCORE_WEIGHTS = (1.0, 0.5, 0.25)
 SHAPE_DRAW_LIMIT = 2.0
 #: The glandular fraction is reached to this (absolute), on the surfaces' labels.
 GF_TOLERANCE = 5e-4
+#: The rescaled breast's voxel volume matches the request to this (relative) in at most
+#: VOLUME_ITERATIONS passes; one that ends within VOLUME_LIMIT is kept and recorded as
+#: unconverged (``measured["volume_rescale"]``), farther off it is refused.
+VOLUME_TOLERANCE = 2e-4
+VOLUME_ITERATIONS = 6
+VOLUME_LIMIT = 0.01
 
 
 class MorphError(PhantomgenError):
     """A morph request cannot be met (bad parameters, a folding warp, an unreachable density)."""
+
+
+def _is_real(x) -> bool:
+    """A real number (numpy scalars included), not a bool or a string."""
+    return isinstance(x, numbers.Real) and not isinstance(x, bool)
 
 
 @dataclass(frozen=True)
@@ -98,21 +110,24 @@ class MorphRequest:
     chest_wall_margin_mm: float = 4.0
 
     def __post_init__(self):
-        if not (isinstance(self.volume_ml, (int, float)) and 50.0 <= self.volume_ml <= 5000.0):
-            raise MorphError(f"volume_ml must be 50-5000 mL, got {self.volume_ml!r}")
-        if not 0.0 <= self.glandular_fraction <= 0.7:
+        if not (_is_real(self.volume_ml) and 50.0 <= self.volume_ml <= 5000.0):
+            raise MorphError(f"volume_ml (--volume) must be 50-5000 mL, got {self.volume_ml!r}")
+        if not (_is_real(self.glandular_fraction) and 0.0 <= self.glandular_fraction <= 0.7):
             raise MorphError(
-                f"glandular_fraction must be a fraction in [0, 0.7], got "
+                f"glandular_fraction (--density) must be a fraction in [0, 0.7], got "
                 f"{self.glandular_fraction!r} (give 0.25 for 25 %)"
             )
-        if not 0.2 <= self.voxel_mm <= 3.0:
-            raise MorphError(f"voxel_mm must be 0.2-3 mm, got {self.voxel_mm!r}")
-        if self.nipple_distance_mm is not None and not 20.0 <= self.nipple_distance_mm <= 300.0:
+        if not (_is_real(self.voxel_mm) and 0.2 <= self.voxel_mm <= 3.0):
+            raise MorphError(f"voxel_mm (--voxel) must be 0.2-3 mm, got {self.voxel_mm!r}")
+        if self.nipple_distance_mm is not None and not (
+            _is_real(self.nipple_distance_mm) and 20.0 <= self.nipple_distance_mm <= 300.0
+        ):
             raise MorphError(
-                f"nipple_distance_mm must be 20-300 mm, got {self.nipple_distance_mm!r}"
+                f"nipple_distance_mm (--nipple-distance) must be 20-300 mm, got "
+                f"{self.nipple_distance_mm!r}"
             )
-        if int(self.blend) < 1:
-            raise MorphError(f"blend must be >= 1, got {self.blend!r}")
+        if not (_is_real(self.blend) and int(self.blend) == self.blend and self.blend >= 1):
+            raise MorphError(f"blend (--blend) must be a whole number >= 1, got {self.blend!r}")
         for name in ("skin_mm", "fat_margin_mm", "chest_wall_margin_mm"):
             if not getattr(self, name) >= 0:
                 raise MorphError(f"{name} must be >= 0, got {getattr(self, name)!r}")
@@ -384,22 +399,16 @@ def morph(
 
     report("morph", 2, 5)
     target_ml = float(request.volume_ml)
-    f = 1.0
-    for _ in range(6):  # rescale until the voxel volume matches the request
-        grid_lo = np.array([0.5 * h, f * lo[1] - 3 * h, f * lo[2] - 3 * h])
-        grid_hi = f * hi + 3 * h
-        n = np.ceil((grid_hi - grid_lo) / h).astype(int) + 1
-        xs, ys, zs = (grid_lo[c] + h * np.arange(n[c]) for c in range(3))
-        pts = np.stack(np.meshgrid(zs, ys, xs, indexing="ij")[::-1], axis=-1).reshape(-1, 3)
-        ind = np.zeros(len(pts), dtype=np.float32)
+
+    def indicator(q):
+        ind = np.zeros(len(q), dtype=np.float32)
         for warp, fld, wk in zip(warps, fields, weights, strict=True):
-            ind += np.float32(wk) * fld["breast"](warp(pts / f))
-        breast = (ind >= 0.5).reshape(n[2], n[1], n[0])
-        got_ml = np.count_nonzero(breast) * h**3 / 1e3
-        if abs(got_ml / target_ml - 1.0) < 2e-4:
-            break
-        f *= (target_ml / got_ml) ** (1.0 / 3.0)
-    del ind
+            ind += np.float32(wk) * fld["breast"](warp(q))
+        return ind
+
+    f, grid_lo, (xs, ys, zs), pts, breast, got_ml, rescale = rescale_to_volume(
+        indicator, lo, hi, h, target_ml
+    )
 
     report("morph", 3, 5)
     bidx = np.flatnonzero(breast.reshape(-1))
@@ -471,6 +480,7 @@ def morph(
             "level_fractions": [float(m) for m in mix],
             "target_surface_volume_ml": float(mesh_volume(target * f, space.faces) / 1e3),
             "surface_sigma_vox": float(sigma),
+            "volume_rescale": rescale,
         }
         provenance = {**base, "measured": measured}
         if not surfaces:
@@ -503,6 +513,66 @@ def morph(
         + " | ".join(failures)
         + "; try another seed, shape or template, or a finer voxel"
     )
+
+
+def rescale_to_volume(indicator, lo, hi, h: float, target_ml: float):
+    """Scale the target about the chest wall until the breast's voxel volume is ``target_ml``.
+
+    The grid (spacing ``h``, chest wall at x = 0, covering the target box ``[lo, hi]``
+    scaled by ``f``) is sampled backwards: a voxel at ``p`` is breast where
+    ``indicator(p / f) >= 0.5``; ``f`` is corrected by the cube root of the volume ratio,
+    at most :data:`VOLUME_ITERATIONS` times, until within :data:`VOLUME_TOLERANCE`.
+
+    Parameters
+    ----------
+    indicator : callable((k, 3) target points, mm) -> (k,) float
+    lo, hi : (3,) float
+        The unscaled target's box (x, y, z), mm.
+    h : float
+        Voxel size, mm.
+    target_ml : float
+
+    Returns
+    -------
+    f, grid_lo, (xs, ys, zs), pts, breast, got_ml, rescale
+        ``rescale``: passes, the relative volume error reached, the tolerance, converged.
+        An unconverged result within :data:`VOLUME_LIMIT` is returned (and recorded by
+        :func:`morph` as ``measured["volume_rescale"]``).
+
+    Raises
+    ------
+    MorphError
+        The volume is still off by more than :data:`VOLUME_LIMIT`.
+    """
+    f = 1.0
+    passes, rel = 0, float("inf")
+    while passes < VOLUME_ITERATIONS:  # rescale until the volume matches
+        passes += 1
+        grid_lo = np.array([0.5 * h, f * lo[1] - 3 * h, f * lo[2] - 3 * h])
+        grid_hi = f * np.asarray(hi) + 3 * h
+        n = np.ceil((grid_hi - grid_lo) / h).astype(int) + 1
+        xs, ys, zs = (grid_lo[c] + h * np.arange(n[c]) for c in range(3))
+        pts = np.stack(np.meshgrid(zs, ys, xs, indexing="ij")[::-1], axis=-1).reshape(-1, 3)
+        breast = (np.asarray(indicator(pts / f)) >= 0.5).reshape(n[2], n[1], n[0])
+        got_ml = np.count_nonzero(breast) * h**3 / 1e3
+        rel = got_ml / target_ml - 1.0
+        if abs(rel) < VOLUME_TOLERANCE or got_ml == 0:
+            break
+        f *= (target_ml / got_ml) ** (1.0 / 3.0)
+    rescale = {
+        "passes": passes,
+        "relative_volume_error": float(rel),
+        "tolerance": VOLUME_TOLERANCE,
+        "converged": bool(abs(rel) < VOLUME_TOLERANCE),
+    }
+    if not abs(rel) <= VOLUME_LIMIT:
+        raise MorphError(
+            f"the morphed breast could not be rescaled to volume_ml {target_ml:g} mL: after "
+            f"{passes} passes its voxel volume is off by {rel:+.2%} (tolerance "
+            f"{VOLUME_TOLERANCE:.2%}, limit {VOLUME_LIMIT:.0%}); try a finer --voxel, another "
+            "seed or template"
+        )
+    return f, grid_lo, (xs, ys, zs), pts, breast, got_ml, rescale
 
 
 def _density(tissues, target_gf: float, h: float, sigma: float):

@@ -1,4 +1,4 @@
-"""Bad inputs found by tools/probe_bad_inputs.py: each a one-line error, exit 2 (docs/bad_inputs.md)."""
+"""Bad inputs found by tools/probe_bad_inputs.py: one-line errors, exit 2 (docs/bad_inputs.md)."""
 
 import json
 

@@ -73,7 +73,7 @@ brief["fe_record"] = {
         "min_J",
         "inverted_elements",
         "max_principal_stretch",
-        "timing_s",
+        "timings",
         "carry",
     )
 }

@@ -29,8 +29,15 @@ from scipy.spatial import cKDTree
 import fem
 from phantomgen.compress.carry import carry_points
 from phantomgen.compress.refine import refine_to_map
-from phantomgen.compress.simple import CompressionError, paddle_frame, volume_changes
-from phantomgen.compress.tetmesh import TetMeshError, TetResult, tetrahedralize
+from phantomgen.compress.simple import (  # MIN_RATIO: re-exported, shared by both models
+    MIN_RATIO,
+    MLO_ANGLE_RANGE_DEG,
+    CompressionError,
+    check_compression_thickness,
+    paddle_frame,
+    volume_changes,
+)
+from phantomgen.compress.tetmesh import METHODS, TetMeshError, TetResult, tetrahedralize
 from phantomgen.compress.tissue_mechanics import (
     BASE_TISSUES,
     MechanicsError,
@@ -51,9 +58,23 @@ from phantomgen.core.phantom import CompressionState, Surface, SurfacePhantom
 from phantomgen.core.version import __version__
 
 G_MS2 = 9.81
-# Smallest compressed/uncompressed ratio accepted: beyond 4:1 the lateral stretch exceeds 2
-# and linear tets of breast size invert long before the plates meet.
-MIN_RATIO = 0.25
+# MIN_RATIO (from .simple, 0.25), the smallest compressed/uncompressed ratio accepted: beyond
+# 4:1 the lateral stretch exceeds 2 and linear tets of breast size invert long before the
+# plates meet (:func:`phantomgen.compress.simple.check_compression_thickness`).
+#: Largest plate force accepted, N: clinical compression forces are ~50-200 N (UK screening
+#: mean ~100 N); 300 N is well past any clinical setting.
+MAX_FORCE_N = 300.0
+#: Accepted ``target_tets``.  The solver holds ~16 KiB per tet at its peak (measured:
+#: 110-160 MiB at 10 k tets, 670-710 MiB at 50 k, 1.3-1.6 GiB at 100 k; benchmarks/results/
+#: fem*.json) and takes ~5 min for 100 k on two cores, so 500 k tets need ~8 GiB and far
+#: longer; below 1 000 tets a breast is a handful of elements across.
+TARGET_TETS_RANGE = (1_000, 500_000)
+FE_BYTES_PER_TET = 16 * 1024
+#: Smallest ``surface_edge_mm``: the phantoms' surfaces have ~1 mm edges (marching cubes at
+#: ~1 mm), so a finer boundary cannot follow them closer and only multiplies the tets.
+MIN_SURFACE_EDGE_MM = 1.0
+#: Linear solvers of ``fem`` (:func:`fem.linear.make_linear_solver`).
+LINEAR_SOLVERS = ("auto", "direct", "pardiso", "scipy", "cg")
 # B-spline knot spacing of the carried displacement (mm): the kinks of the piecewise-linear FE
 # field are smoothed over ~±2 mm, well below the tet size (~4–6 mm) and the plate contact scale.
 CARRY_GRID_MM = 1.0
@@ -90,10 +111,13 @@ class FEOptions:
     Attributes
     ----------
     thickness_mm, force_n : float or None
-        Exactly one: the target plate separation (mm) or the target plate force (N).
+        Exactly one: the target plate separation (mm; :func:`compress_fe` refuses one below
+        25 % of the breast's thickness or below 20 mm,
+        :func:`phantomgen.compress.simple.check_compression_thickness`) or the target plate
+        force (N, at most :data:`MAX_FORCE_N` = 300).
     view : {"cc", "mlo"}
     mlo_angle_deg : float
-        Paddle angle about the nipple axis for MLO.
+        Paddle angle about the nipple axis for MLO, in (0, 90]°.
     chest_wall : {"sliding", "fixed"}
         Sliding: u_x = 0 on the x = 0 face, free in its plane (one node also held along the
         transverse axis to remove the rigid sliding mode).  Fixed: the face is clamped.
@@ -103,18 +127,19 @@ class FEOptions:
         g_upright = −z.
     mesher : {"tetgen", "ftetwild"}
     target_tets : int
-        Approximate element count (:func:`phantomgen.compress.tetmesh.tetrahedralize`).
+        Approximate element count (:func:`phantomgen.compress.tetmesh.tetrahedralize`),
+        :data:`TARGET_TETS_RANGE` (1 000-500 000: ~16 KiB per tet in the solver).
     surface_edge_mm : float or None
-        Edge of the coarsened outer surface, mm (default: the interior edge); a finer
-        boundary follows the fine surface more closely at the price of more tets.
+        Edge of the coarsened outer surface, mm, at least 1 (default: the interior edge); a
+        finer boundary follows the fine surface more closely at the price of more tets.
     material_source : {"surfaces", "labels"}
         Tissue fractions per tet from the nested surfaces (winding numbers) or the label volume.
     mechanics : str or None
         A mechanics TOML overriding ``phantomgen/compress/data/mechanics.toml``.
     steps : int
-        Initial load steps of the Newton solver (adaptive afterwards).
+        Initial load steps of the Newton solver (adaptive afterwards), >= 1.
     max_steps : int
-        Most load-step attempts (accepted + cut back) before the solve gives up.
+        Most load-step attempts (accepted + cut back) before the solve gives up, >= steps.
     tol : float
         Force tolerance of the Newton solver (relative).
     linear : str
@@ -134,6 +159,9 @@ class FEOptions:
     max_wall_pull_mm : float
         Largest pull of the breast's wall ring back onto the wall (:func:`wall_pull`); the
         blend over :data:`WALL_BAND_MM` stays one-to-one below half the band (the default).
+
+    Every field is checked on construction; a bad one raises :class:`CompressionError`
+    naming the field and its CLI option.
     """
 
     thickness_mm: float | None = None
@@ -168,26 +196,107 @@ class FEOptions:
             "max_wall_pull_mm",
         ):
             v = getattr(self, name)
-            if not (np.isfinite(v) and v > 0):
+            if not (_is_number(v) and np.isfinite(v) and v > 0):
                 raise CompressionError(f"{name} must be a positive number, got {v!r}")
         if (self.thickness_mm is None) == (self.force_n is None):
-            raise CompressionError("give exactly one of a target thickness (mm) or force (N)")
-        for name in ("thickness_mm", "force_n"):
+            raise CompressionError(
+                "give exactly one of a target thickness (--thickness, mm) or force (--force, N)"
+            )
+        for name, flag, unit in (
+            ("thickness_mm", "--thickness", "mm"),
+            ("force_n", "--force", "N"),
+        ):
             v = getattr(self, name)
-            if v is not None and not (np.isfinite(v) and v > 0):
-                raise CompressionError(f"{name} must be a positive number, got {v!r}")
+            if v is not None and not (_is_number(v) and np.isfinite(v) and v > 0):
+                raise CompressionError(
+                    f"{name} ({flag}) must be a positive number of {unit}, got {v!r}"
+                )
+        if self.force_n is not None and self.force_n > MAX_FORCE_N:
+            raise CompressionError(
+                f"force_n (--force) {self.force_n:g} N is above the {MAX_FORCE_N:g} N the FE "
+                "model accepts (clinical compression forces are ~50-200 N, mean ~100 N)"
+            )
+        if str(self.view).lower() not in ("cc", "mlo"):
+            raise CompressionError(f"view (--view) must be 'cc' or 'mlo', got {self.view!r}")
+        lo, hi = MLO_ANGLE_RANGE_DEG
+        a = self.mlo_angle_deg
+        if str(self.view).lower() == "mlo" and not (_is_number(a) and lo < a <= hi):
+            raise CompressionError(
+                f"mlo_angle_deg (--mlo-angle) {a!r}° is not an MLO paddle angle: it "
+                f"must be above {lo:g}° and at most {hi:g}° about the nipple axis (0° is the CC "
+                "view, 90° the ML view; clinically 40-60°, default 45°)"
+            )
         if self.chest_wall not in ("sliding", "fixed"):
             raise CompressionError(
-                f"chest_wall must be 'sliding' or 'fixed', got {self.chest_wall!r}"
+                f"chest_wall (--chest-wall) must be 'sliding' or 'fixed', got {self.chest_wall!r}"
             )
-        if not (np.isfinite(self.carry_grid_mm) and 0.1 <= self.carry_grid_mm <= 5.0):
+        if not isinstance(self.gravity, bool | np.bool_):
+            raise CompressionError(f"gravity must be True or False, got {self.gravity!r}")
+        if self.mesher not in METHODS:
             raise CompressionError(
-                f"carry_grid_mm must be between 0.1 and 5 mm, got {self.carry_grid_mm!r}"
+                f"mesher (--mesher) must be one of {', '.join(METHODS)}, got {self.mesher!r}"
+            )
+        lo, hi = TARGET_TETS_RANGE
+        n = self.target_tets
+        if not (_is_int(n) and lo <= n <= hi):
+            big = _is_number(n) and np.isfinite(n) and n > hi
+            need = f" (about {n * FE_BYTES_PER_TET / 2**30:.3g} GiB in the solver)" if big else ""
+            raise CompressionError(
+                f"target_tets (--target-tets) must be a whole number of tets in {lo}-{hi}, got "
+                f"{n!r}{need}: the solver holds ~{FE_BYTES_PER_TET // 1024} KiB per tet "
+                f"(1.3-1.6 GiB at 100 k) and a breast needs at least {lo} tets"
+            )
+        e = self.surface_edge_mm
+        if e is not None and not (_is_number(e) and np.isfinite(e) and e >= MIN_SURFACE_EDGE_MM):
+            raise CompressionError(
+                f"surface_edge_mm (--surface-edge) must be at least {MIN_SURFACE_EDGE_MM:g} mm "
+                f"(the phantom's surfaces have ~1 mm edges) or left out, got {e!r}"
             )
         if self.material_source not in ("surfaces", "labels"):
             raise CompressionError(
-                f"material_source must be 'surfaces' or 'labels', got {self.material_source!r}"
+                f"material_source (--material-source) must be 'surfaces' or 'labels', got "
+                f"{self.material_source!r}"
             )
+        if self.mechanics is not None and not Path(self.mechanics).is_file():
+            raise CompressionError(
+                f"mechanics (--materials) {str(self.mechanics)!r} is not a file; give a "
+                "mechanics TOML (see phantomgen/compress/data/mechanics.toml) or leave it out"
+            )
+        if not (_is_int(self.steps) and self.steps >= 1):
+            raise CompressionError(
+                f"steps (--steps) must be a whole number of load steps >= 1, got {self.steps!r}"
+                " (10 is the default; more, smaller steps help a solve that does not converge)"
+            )
+        if not (_is_int(self.max_steps) and self.max_steps >= self.steps):
+            raise CompressionError(
+                f"max_steps must be a whole number >= steps ({self.steps}), got "
+                f"{self.max_steps!r}: the solve needs at least its initial steps"
+            )
+        if not (_is_number(self.tol) and 0 < self.tol < 1):
+            raise CompressionError(
+                f"tol must be a relative force tolerance in (0, 1), got {self.tol!r} (default 1e-8)"
+            )
+        if not (_is_number(self.force_tol) and 0 < self.force_tol <= 0.5):
+            raise CompressionError(
+                f"force_tol must be a relative tolerance in (0, 0.5], got {self.force_tol!r} "
+                "(default 0.01)"
+            )
+        if self.linear not in LINEAR_SOLVERS:
+            raise CompressionError(
+                f"linear must be one of {', '.join(LINEAR_SOLVERS)}, got {self.linear!r}"
+            )
+        if not (_is_number(self.carry_grid_mm) and 0.1 <= self.carry_grid_mm <= 5.0):
+            raise CompressionError(
+                f"carry_grid_mm must be between 0.1 and 5 mm, got {self.carry_grid_mm!r}"
+            )
+
+
+def _is_number(x) -> bool:
+    return isinstance(x, int | float | np.integer | np.floating) and not isinstance(x, bool)
+
+
+def _is_int(x) -> bool:
+    return isinstance(x, int | np.integer) and not isinstance(x, bool)
 
 
 @dataclass(frozen=True)
@@ -221,21 +330,11 @@ def _frame_vectors(view: str, angle: float) -> tuple[np.ndarray, np.ndarray, np.
 
 
 def check_thickness(outer_vertices: np.ndarray, thickness_mm: float, axis: np.ndarray) -> float:
-    """The breast's extent (mm) along ``axis``; raises for a thickness it cannot reach."""
+    """The breast's extent (mm) along ``axis``; raises for a thickness the models do not
+    support (:func:`phantomgen.compress.simple.check_compression_thickness`)."""
     za = np.asarray(outer_vertices) @ axis
     height = float(za.max() - za.min())
-    if thickness_mm >= height:
-        raise CompressionError(
-            f"the breast is only {height:.1f} mm thick along the compression axis; a compressed "
-            f"thickness of {thickness_mm:.1f} mm cannot be reached by compression (choose a "
-            f"thickness below {height:.1f} mm)"
-        )
-    if thickness_mm < MIN_RATIO * height:
-        raise CompressionError(
-            f"a thickness of {thickness_mm:.1f} mm is {thickness_mm / height:.0%} of the "
-            f"breast's {height:.1f} mm: the FE model accepts compression to at least "
-            f"{MIN_RATIO:.0%} ({MIN_RATIO * height:.1f} mm); choose a larger thickness"
-        )
+    check_compression_thickness(thickness_mm, height)
     return height
 
 
@@ -336,6 +435,8 @@ def _solve(problem, options, progress, checkpoint, stop=None):
             stop=stop,
         )
     except fem.FEMError as exc:
+        if getattr(exc, "state_path", None) is None:  # refused before any load step
+            raise CompressionError(f"the FE solver refused its settings: {exc}") from exc
         raise CompressionError(
             f"the FE compression did not converge: {exc}. Try more initial steps "
             "(--steps), a coarser or better mesh (--target-tets, --mesher ftetwild) or a "
@@ -881,13 +982,34 @@ def compress_fe(
     Returns
     -------
     FECompressionResult
+        Its record ends with ``timings``: every time measurement (``mesh_s``,
+        ``materials_s``, ``solve_s``, ``carry_s``, ``untangle_s``, ``total_s`` =
+        ``wall_time_s``, the mesher's ``tetmesh_*_s`` and ``newton_steps_s`` per load step);
+        the rest of the record holds none.
 
     Raises
     ------
     CompressionError
-        A thickness the breast cannot reach, a mesh or set-up problem, or an unconverged
-        solve (the message names the saved state).
+        A thickness the models do not support or the breast cannot reach, a mesh or set-up
+        problem, an unconverged solve (the message names the saved state); any other
+        ``fem.FEMError`` (fem imports nothing of ours, so its error is a RuntimeError) is
+        turned into one too.
     """
+    if not isinstance(options, FEOptions):
+        raise CompressionError(
+            f"options must be a phantomgen.compress.fe.FEOptions, got {type(options).__name__}"
+        )
+    try:
+        return _compress_fe(phantom, options, progress, checkpoint)
+    except fem.FEMError as exc:  # any solver error not named on the way: one named error
+        raise CompressionError(
+            f"the FE model could not run: {exc} (fem.FEMError; check the phantom's outer "
+            "surface and the FE options)"
+        ) from exc
+
+
+def _compress_fe(phantom, options, progress, checkpoint) -> FECompressionResult:
+    """:func:`compress_fe` without the final conversion of solver errors."""
     report = progress or (lambda stage, info: None)
     times: dict[str, float] = {}
     t_all = time.perf_counter()
@@ -1046,8 +1168,13 @@ def compress_fe(
     )
     times["total_s"] = time.perf_counter() - t_all
     record["checks"] = checks
-    record["timing_s"] = times
-    record["wall_time_s"] = times["total_s"]
+    # every time measurement in one block, last: the rest is the same for the same inputs
+    record["timings"] = {
+        **times,
+        "wall_time_s": times["total_s"],
+        **{f"tetmesh_{k}": v for k, v in tet.timings.items()},
+        "newton_steps_s": [h.get("time_s") for h in res.history],
+    }
     provenance = dict(phantom.provenance)
     provenance["compression"] = {
         "model": "fe",
@@ -1200,7 +1327,7 @@ def _record(o: FEOutcome) -> dict:
     newton = [
         {
             k: h.get(k)
-            for k in ("load", "dload", "iterations", "status", "time_s", "plane_forces")
+            for k in ("load", "dload", "iterations", "status", "plane_forces")  # time: timings
             if k in h
         }
         for h in res.history
@@ -1239,7 +1366,6 @@ def _record(o: FEOutcome) -> dict:
             "chest_wall_nodes": int(len(chest)),
             "quality": tet.quality,
             "parameters": tet.parameters,
-            "wall_time_s": tet.wall_time_s,
         },
         "materials": {
             "table": mech.to_dict(),
@@ -1313,9 +1439,7 @@ def write_fe_compression(
     out = Path(folder)
     with atomic_folder(out) as tmp:
         write_files(tmp, phantom_files(result.phantom))
-        frac = {
-            f"fraction_{t}": result.tissue_fractions[:, i] for i, t in enumerate(BASE_TISSUES)
-        }
+        frac = {f"fraction_{t}": result.tissue_fractions[:, i] for i, t in enumerate(BASE_TISSUES)}
         fem.write_vtu(
             tmp / "fe_mesh.vtu", result.mesh, result.result, deformed=True, extra_cell_data=frac
         )

@@ -40,6 +40,81 @@ class CompressionError(PhantomgenError):
     """A compression request the breast cannot satisfy."""
 
 
+#: Smallest compressed / uncompressed thickness the models accept (along the compression
+#: axis).  The FE model's limit (:data:`phantomgen.compress.fe.MIN_RATIO`): beyond 4:1 the
+#: lateral stretch exceeds 2 and linear tets of breast size invert before the plates meet;
+#: the simple model (the FE model's baseline, compared on the same request) takes the same.
+MIN_RATIO = 0.25
+#: Absolute floor of the compressed thickness, mm.  Clinical compressed thicknesses are
+#: ~20-90 mm (Yaffe et al., Med Phys 36:5437, 2009: mean 59 ± 16 mm; the DgN dose tables
+#: of :mod:`phantomgen.xray.dosimetry` cover 20-110 mm): a thinner target is almost always a
+#: unit slip (cm for mm).
+MIN_THICKNESS_MM = 20.0
+#: MLO paddle angles accepted (about the nipple axis): 0 is the CC view, 90 the ML view;
+#: clinically 40-60°.
+MLO_ANGLE_RANGE_DEG = (0.0, 90.0)
+
+
+def _cm_hint(thickness_mm: float, height_mm: float) -> str:
+    """' (did you mean 5 cm = 50 mm?)' when ten times the value would be accepted."""
+    t10 = 10.0 * thickness_mm
+    ok = max(MIN_THICKNESS_MM, MIN_RATIO * height_mm) <= t10 < height_mm
+    return f" (did you mean {thickness_mm:g} cm = {t10:g} mm?)" if ok else ""
+
+
+def check_compression_thickness(thickness_mm, height_mm: float) -> float:
+    """Refuse a target thickness the compression models do not support; return the ratio.
+
+    Parameters
+    ----------
+    thickness_mm : float
+        Requested compressed thickness (plate separation), mm.
+    height_mm : float
+        The breast's uncompressed extent along the compression axis, mm.
+
+    Returns
+    -------
+    float
+        ``thickness_mm / height_mm``.
+
+    Raises
+    ------
+    CompressionError
+        NaN, inf, zero or negative; not below the uncompressed thickness; below
+        :data:`MIN_RATIO` of it or below :data:`MIN_THICKNESS_MM` (the message suggests the
+        value in cm when ten times it would be accepted).
+    """
+    try:
+        t = float(thickness_mm)
+    except (TypeError, ValueError):
+        t = float("nan")
+    if not (np.isfinite(t) and t > 0):
+        raise CompressionError(
+            f"thickness (--thickness) must be a positive number of mm, got {thickness_mm!r}"
+        )
+    h = float(height_mm)
+    if t >= h:
+        raise CompressionError(
+            f"the breast is only {h:.1f} mm thick along the compression axis; a compressed "
+            f"thickness of {t:.1f} mm cannot be reached by compression (choose a "
+            f"thickness below {h:.1f} mm)"
+        )
+    r = t / h
+    if r < MIN_RATIO:
+        raise CompressionError(
+            f"thickness (--thickness) {t:g} mm is {r:.0%} of the breast's {h:.1f} mm along "
+            f"the compression axis: the models support compression to at least "
+            f"{MIN_RATIO:.0%} of it (here {MIN_RATIO * h:.1f}-{h:.1f} mm){_cm_hint(t, h)}"
+        )
+    if t < MIN_THICKNESS_MM:
+        raise CompressionError(
+            f"thickness (--thickness) {t:g} mm is below the {MIN_THICKNESS_MM:g} mm the "
+            f"models support (clinical compressed thicknesses are ~20-90 mm, mean 59 ± 16 mm, "
+            f"Yaffe et al. 2009){_cm_hint(t, h)}"
+        )
+    return r
+
+
 @dataclass(frozen=True)
 class PaddleFrame:
     """Orthonormal compression frame.
@@ -61,13 +136,24 @@ class PaddleFrame:
 
 def paddle_frame(view: str = "cc", mlo_angle_deg: float = 45.0) -> PaddleFrame:
     """Compression frame for a CC or MLO view (MLO: axis rotated about x)."""
-    view = view.lower()
+    view = str(view).lower()
     if view == "cc":
         theta = 0.0
     elif view == "mlo":
-        theta = np.deg2rad(mlo_angle_deg)
+        lo, hi = MLO_ANGLE_RANGE_DEG
+        try:
+            angle = float(mlo_angle_deg)
+        except (TypeError, ValueError):
+            angle = float("nan")
+        if not lo < angle <= hi:
+            raise CompressionError(
+                f"mlo_angle_deg (--mlo-angle) {mlo_angle_deg!r}° is not an MLO paddle angle: "
+                f"it must be above {lo:g}° and at most {hi:g}° about the nipple axis (0° is "
+                "the CC view, 90° the ML view; clinically 40-60°, default 45°)"
+            )
+        theta = np.deg2rad(angle)
     else:
-        raise CompressionError(f"view must be 'cc' or 'mlo', got {view!r}")
+        raise CompressionError(f"view (--view) must be 'cc' or 'mlo', got {view!r}")
     a = np.array([0.0, np.sin(theta), np.cos(theta)])
     x = np.array([1.0, 0.0, 0.0])
     return PaddleFrame(tuple(a), tuple(x), tuple(np.cross(a, x)))
@@ -99,15 +185,8 @@ def simple_compression_map(
     a, xn, b = (np.asarray(e) for e in (frame.axis, frame.nipple, frame.transverse))
     za, zb = v @ a, v @ b
     height = float(za.max() - za.min())
-    if not np.isfinite(thickness_mm) or thickness_mm <= 0:
-        raise CompressionError(f"thickness must be a positive number of mm, got {thickness_mm!r}")
-    if thickness_mm >= height:
-        raise CompressionError(
-            f"the breast is only {height:.1f} mm thick along the compression axis; a compressed "
-            f"thickness of {thickness_mm:.1f} mm cannot be reached by compression (choose a "
-            f"thickness below {height:.1f} mm)"
-        )
-    r = thickness_mm / height
+    r = check_compression_thickness(thickness_mm, height)
+    thickness_mm = float(thickness_mm)
     stretch = 1.0 / np.sqrt(r)
     a_mid = 0.5 * (za.max() + za.min())
     b_mid = 0.5 * (zb.max() + zb.min())
@@ -185,7 +264,15 @@ def compress_simple(
         phantom is defined by its surfaces).
     record : dict
         Contents of ``compression.json``: thickness reached, volumes before and
-        after per surface, the map, the paddle planes, timing.
+        after per surface, the map, the paddle planes; the one time-dependent entry,
+        ``timings`` (``{"wall_time_s": s}``), comes last, so the rest is the same for
+        the same inputs.
+
+    Raises
+    ------
+    CompressionError
+        A view or MLO angle out of range, or a thickness :func:`check_compression_thickness`
+        refuses.
     """
     t0 = time.perf_counter()
     frame = paddle_frame(view, mlo_angle_deg)
@@ -212,8 +299,8 @@ def compress_simple(
         "det_F": float(np.linalg.det(matrix)),
         "volumes": volumes,
         "max_abs_relative_volume_change": max(abs(x["relative_change"]) for x in volumes),
-        "wall_time_s": time.perf_counter() - t0,
         "software": {"phantomgen": __version__},
+        "timings": {"wall_time_s": time.perf_counter() - t0},
     }
     provenance = dict(phantom.provenance)
     provenance["compression"] = {k: record[k] for k in ("model", "view", "target_thickness_mm")}

@@ -38,7 +38,7 @@ import contextlib
 import os
 import tempfile
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -92,6 +92,12 @@ _MIN_DIHEDRAL_RANGE = (0.0, 20.0)
 _MIN_RADIUS_EDGE = 1.1
 #: Largest accepted relative volume difference between a tet mesh and its boundary input.
 _VOLUME_TOL = 0.02
+#: Secant steps of the volume-restoring offset (:func:`_restore_volume`), its target
+#: (relative volume error) and the error above which the coarse surface is refused (between
+#: the two it is kept, with ``volume_restore_converged`` False in the report).
+_RESTORE_STEPS = 4
+_RESTORE_TOL = 1e-9
+_RESTORE_LIMIT = 1e-3
 #: Chest-wall vertices moved back onto their plane when within this fraction of edge_mm
 #: and on a coarse face whose normal is within this angle of -x.
 _SNAP_FRACTION = 0.1
@@ -139,6 +145,10 @@ class TetResult:
         preparation report; JSON-serializable.
     wall_time_s : float
         Total time of :func:`tetrahedralize`, s.
+    timings : dict
+        Every time measurement, s: ``prepare_s`` (:func:`prepare_surface`, None for fTetWild
+        on a raw surface), ``mesher_s``, ``total_s`` (= ``wall_time_s``).  ``parameters`` and
+        ``quality`` hold none, so they are the same for the same input.
     """
 
     nodes: np.ndarray
@@ -148,6 +158,7 @@ class TetResult:
     method: str
     parameters: dict
     wall_time_s: float
+    timings: dict = field(default_factory=dict)
 
 
 # --------------------------------------------------------------------------- quality
@@ -443,9 +454,9 @@ def _restore_volume(v, f, volume: float, fixed_x: np.ndarray | None) -> tuple[np
     v_start = mesh_volume(v, f)
     d0, e0 = 0.0, v_start - volume
     d1 = -e0 / _area(v, f)
-    for _ in range(4):
+    for _ in range(_RESTORE_STEPS):
         e1 = mesh_volume(moved(d1), f) - volume
-        if e1 == e0 or abs(e1) <= 1e-9 * volume:
+        if e1 == e0 or abs(e1) <= _RESTORE_TOL * volume:
             break
         d0, e0, d1 = d1, e1, d1 - e1 * (d1 - d0) / (e1 - e0)
     return moved(d1), float(d1)
@@ -530,7 +541,9 @@ def prepare_surface(
         (4√3·area / Σ edge², 1 equilateral), ``repaired`` (what the repair fixed, or None),
         ``valence3_removed`` (flat valence-3 vertices dropped), ``chest_wall_x_mm`` and
         ``chest_wall_snapped`` (coarse vertices put on the flat face at the smallest x; None
-        without such a face), ``wall_time_s``.
+        without such a face), ``volume_restore_converged`` (the volume-restoring offset
+        reached ``volume_restore_tolerance``; refused beyond 0.1 %), ``timings``
+        (``{"total_s": s}``, the only time-dependent entry).
 
     Raises
     ------
@@ -577,6 +590,14 @@ def prepare_surface(
             "`phantomgen validate`, choose a smaller edge, or use method='ftetwild'"
         )
     vol1 = mesh_volume(vc, fc)
+    restore_err = float(vol1 / vol0 - 1.0)
+    if not abs(restore_err) <= _RESTORE_LIMIT:
+        raise TetMeshError(
+            f"the coarsened outer surface encloses {vol1:.6g} mm³ instead of the input's "
+            f"{vol0:.6g} mm³ (relative {restore_err:+.2g}) after {_RESTORE_STEPS} secant steps "
+            f"of the volume-restoring offset (limit {_RESTORE_LIMIT:.2g}); the surface probably "
+            "has very thin parts: choose a smaller edge, or use method='ftetwild'"
+        )
     haus = max(_distances(vc, v, f).max(), _distances(v[np.unique(f)], vc, fc).max())
     t = vc[fc]
     edge = np.linalg.norm(t[:, [1, 2, 0]] - t, axis=2)
@@ -589,6 +610,9 @@ def prepare_surface(
         "volume_after_mm3": float(vol1),
         "volume_relative_change": float(vol1 / vol0 - 1.0),
         "volume_offset_mm": offset,
+        # the secant offset's target is 1e-9; a result within _RESTORE_LIMIT is kept
+        "volume_restore_tolerance": _RESTORE_TOL,
+        "volume_restore_converged": bool(abs(vol1 - vol0) <= _RESTORE_TOL * abs(vol0)),
         "hausdorff_mm": float(haus),
         "median_edge_mm": float(np.median(edge)),
         "min_triangle_quality": float(triangle_quality(vc, fc).min()),
@@ -596,7 +620,7 @@ def prepare_surface(
         "valence3_removed": n_valence3,
         "chest_wall_x_mm": x0 if has_wall else None,
         "chest_wall_snapped": int(len(snapped)) if has_wall else None,
-        "wall_time_s": time.perf_counter() - t0,
+        "timings": {"total_s": time.perf_counter() - t0},  # the one time-dependent entry
     }
     return vc, fc, report
 
@@ -876,6 +900,7 @@ def tetrahedralize(
     prep, prepare_error, attempts = None, None, None
     if method == "tetgen":
         sv, sf, prep = prepare_surface(v, f, edge_mm=sh, repair=repair)
+        t_mesher = time.perf_counter()
         nodes, tets, opts = _run_tetgen(sv, sf, h, min_dihedral_deg, max_radius_edge, n_est)
     else:
         try:
@@ -883,7 +908,13 @@ def tetrahedralize(
         except TetMeshError as exc:
             sv, sf, prepare_error = v, f, str(exc)
         n_target = None if edge_mm is not None else (target_tets or DEFAULT_TARGET_TETS)
+        t_mesher = time.perf_counter()
         nodes, tets, opts, attempts = _ftetwild_near_target(sv, sf, h, n_target)
+    mesher_s = time.perf_counter() - t_mesher
+    timings = {"prepare_s": None, "mesher_s": mesher_s}
+    if prep is not None:  # its time goes to the timings, the rest into the parameters
+        prep = dict(prep)
+        timings["prepare_s"] = prep.pop("timings")["total_s"]
     if len(tets) == 0:
         raise TetMeshError(f"{method} returned no tets; check that the surface is closed")
     nodes, tets = _finish(nodes, tets)
@@ -911,7 +942,11 @@ def tetrahedralize(
         "prepare": prep,
         "prepare_error": prepare_error,
         "ftetwild_attempts": attempts,
+        # fTetWild's count (re-run at most twice) ended within the factor of the target; when
+        # False the mesh is kept (the attempts say how far off it is)
+        "ftetwild_count_within_factor": _within_factor(attempts, edge_mm, target_tets),
     }
+    total = time.perf_counter() - t0
     return TetResult(
         nodes=_readonly(nodes),
         tets=_readonly(tets),
@@ -919,5 +954,16 @@ def tetrahedralize(
         quality=quality,
         method=method,
         parameters=parameters,
-        wall_time_s=time.perf_counter() - t0,
+        wall_time_s=total,
+        timings={**timings, "total_s": total},
     )
+
+
+def _within_factor(attempts, edge_mm, target_tets) -> bool | None:
+    """Whether fTetWild's kept count is within :data:`_FTETWILD_COUNT_FACTOR` of the target
+    (None without a target count or for TetGen)."""
+    if attempts is None or edge_mm is not None:
+        return None
+    target = int(target_tets or DEFAULT_TARGET_TETS)
+    miss = abs(np.log(max(attempts[0]["n_tets"], 1) / target))
+    return bool(miss <= np.log(_FTETWILD_COUNT_FACTOR))

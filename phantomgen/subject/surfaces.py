@@ -526,7 +526,9 @@ def surfaces_from_labels(
         always checked.
     return_info : bool
         Also return a dict (step, sigma, marching-cubes and final face counts,
-        breast volume from the mesh and from the voxel count).
+        breast volume from the mesh and from the voxel count, and with
+        ``target_faces`` whether it was met: the step stops growing at 16 voxels,
+        where ``target_faces_met`` is False and the surfaces have more faces).
 
     Returns
     -------
@@ -594,6 +596,8 @@ def surfaces_from_labels(
         "dropped_component_volume_mm3": dropped,
         "outer_volume_mm3": surfaces[0].volume_mm3 if surfaces else 0.0,
         "outer_voxel_volume_mm3": n_breast_vox * volume.voxel_volume_mm3,
+        "target_faces": target_faces,
+        "target_faces_met": None if target_faces is None else bool(n_raw <= target_faces),
     }
     return surfaces, info
 

@@ -44,6 +44,7 @@ Labels: 0 air, 1 skin, 2 adipose, 3 fgt25, 4 fgt75, 5 fgt100
 from __future__ import annotations
 
 import dataclasses
+import os
 from dataclasses import dataclass
 
 import numpy as np
@@ -59,7 +60,37 @@ from phantomgen.core.version import __version__
 class SynthesisError(PhantomgenError):
     """A synthetic-subject parameter that cannot be used."""
 
-_MIN_VOLUME_ML = 20.0
+
+#: Breast volumes synth supports, mL.  Published breast volumes: 150-1490 mL (mastectomy
+#: specimens, Kayar et al., Breast Cancer Basic Clin Res 5:43, 2011); the project's
+#: populations draw 200-2000 mL (:meth:`SubjectParams.draw`, ``templates.sampling``).  The
+#: range keeps a margin on both sides; beyond it the grid (and the run time) grows without a
+#: breast to show for it (1e6 mL ran for minutes at 4 GB).
+VOLUME_RANGE_ML = (100.0, 3000.0)
+#: Volumetric glandular fractions synth supports (Yaffe et al., Med Phys 36:5437, 2009: 95 %
+#: of women below 0.45; breast CT rarely above 0.5); the same range as ``templates.morph``.
+GLANDULAR_RANGE = (0.0, 0.7)
+#: Bytes held per voxel at the peak of :func:`synthesize`, measured (ru_maxrss) on the
+#: default 600 mL subject: 60 B at 0.4-0.6 mm voxels, 135 B at 0.75-1 mm (where the septa's
+#: coarse ~1 mm grid is the full grid and its k-d tree query holds ~56 B per voxel).
+_SYNTH_BYTES_PER_VOXEL = (64.0, 140.0)
+#: ... and of :func:`surfaces_from_labels` after it (:func:`synthesize_phantom`): ~143 B per
+#: voxel plus ~0.75 GiB for the meshes and their checks (1.0 and 0.6 mm voxels, 600 mL).
+_SURFACE_BYTES_PER_VOXEL = 150.0
+_SURFACE_FIXED_BYTES = 1.0 * 2**30
+#: Fraction of the available memory a synthesis may plan to use.
+_MEMORY_FRACTION = 0.8
+
+
+def _finite(name: str, value, unit: str = "") -> float:
+    """``value`` as a float, or SynthesisError for a non-number, NaN or inf."""
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise SynthesisError(f"{name} must be a number{unit}, got {value!r}") from None
+    if not np.isfinite(v):
+        raise SynthesisError(f"{name} must be a finite number{unit}, got {value!r}")
+    return v
 
 
 @dataclass(frozen=True)
@@ -72,10 +103,12 @@ class SubjectParams:
     Parameters
     ----------
     volume_ml : float
-        Enclosed breast volume (skin included), mL.  Drawn 200-2000.
+        Enclosed breast volume (skin included), mL.  Drawn 200-2000; accepted
+        100-3000 (:data:`VOLUME_RANGE_ML`).
     glandular_fraction : float
-        Volumetric glandular fraction of the whole breast, 0-0.6
-        (fgt25 counts 0.25, fgt75 0.75, fgt100 1.0).
+        Volumetric glandular fraction of the whole breast, drawn 0.04-0.6, accepted
+        0-0.7 (:data:`GLANDULAR_RANGE`; fgt25 counts 0.25, fgt75 0.75, fgt100 1.0).
+        Every number must be finite (NaN / inf raise :class:`SynthesisError`).
     aspect_zy : float
         Height / width of the chest-wall cross-section (a_z / a_y), ~0.75-1.05.
     projection : float
@@ -173,11 +206,34 @@ class SubjectParams:
     septa_warp_mm: float = 2.0
 
     def __post_init__(self):
-        if not self.volume_ml >= _MIN_VOLUME_ML:
-            raise SynthesisError(f"volume_ml must be >= {_MIN_VOLUME_ML}, got {self.volume_ml}")
-        if not 0.0 <= self.glandular_fraction <= 0.7:
+        cli = {"volume_ml": " (--volume, mL)", "glandular_fraction": " (--glandular)"}
+        for f in dataclasses.fields(self):  # NaN / inf in any number: refused by name
+            value = getattr(self, f.name)
+            name = f.name + cli.get(f.name, "")
+            if isinstance(value, tuple):
+                for item in np.ravel(np.asarray(value, dtype=object)):
+                    _finite(name, item)
+            else:
+                _finite(name, value)
+        lo, hi = VOLUME_RANGE_ML
+        if not lo <= self.volume_ml <= hi:
             raise SynthesisError(
-                f"glandular_fraction must be in [0, 0.7], got {self.glandular_fraction}"
+                f"volume_ml (--volume) {self.volume_ml:g} mL is outside the {lo:g}-{hi:g} mL "
+                "synth supports (published breast volumes: 150-1490 mL, Kayar et al. 2011; "
+                "populations here draw 200-2000 mL); give the volume in mL, e.g. 600"
+            )
+        lo, hi = GLANDULAR_RANGE
+        if not lo <= self.glandular_fraction <= hi:
+            hint = (
+                f" (did you mean {self.glandular_fraction / 100:g}, i.e. "
+                f"{self.glandular_fraction:g} %?)"
+                if 1.0 < self.glandular_fraction <= 100 * hi
+                else ""
+            )
+            raise SynthesisError(
+                f"glandular_fraction (--glandular) {self.glandular_fraction:g} is outside the "
+                f"{lo:g}-{hi:g} synth supports (a fraction by volume; 95 % of women are below "
+                f"0.45, Yaffe et al. 2009){hint}"
             )
         fr = tuple(float(f) for f in self.fgt_level_fractions)
         if len(fr) != 3 or min(fr) < 0 or abs(sum(fr) - 1.0) > 1e-6:
@@ -192,9 +248,18 @@ class SubjectParams:
             "septa_cell_mm",
             "septa_elongation",
             "noise_outer_mm",
+            "nipple_radius_mm",
+            "nipple_height_mm",
+            "lobule_cell_mm",
+            "lobule_wall_mm",
+            "gland_axial_width",
+            "gland_radial_width",
         ):
             if not getattr(self, name) > 0:
                 raise SynthesisError(f"{name} must be positive, got {getattr(self, name)}")
+        for name in ("fat_margin_mm", "chest_wall_margin_mm", "septa_fraction", "noise_inner_mm"):
+            if not getattr(self, name) >= 0:
+                raise SynthesisError(f"{name} must be >= 0, got {getattr(self, name)}")
         # Normalise containers so equal parameters compare (and hash) equal.
         object.__setattr__(self, "fgt_level_fractions", fr)
         object.__setattr__(self, "gland_offset", tuple(float(g) for g in self.gland_offset))
@@ -433,16 +498,25 @@ def _breast_mask(shape: _Shape, grid: _Grid, fillet_mm: float = 1.0, want_fields
     return mask, rho_rel[:, :, nb:], u[:, :, nb:], w[:, :, nb:]
 
 
+#: The voxel volume of the fitted shape matches ``volume_ml`` to this (relative) ...
+VOLUME_FIT_TOLERANCE = 0.005
+#: ... and a fit that ends farther off than this is refused (within it, it is recorded).
+VOLUME_FIT_LIMIT = 0.02
+
+
 def _fit_shape(params: SubjectParams, voxel_mm: float):
     """Scale the shape so that the voxel volume matches ``volume_ml``.
 
     A coarse pass (>= 1 mm voxels) corrects the quadrature estimate for the
-    nipple and the fillet; the final-resolution pass is repeated once more if
-    still off by more than 0.5 %.
+    nipple and the fillet; the final-resolution pass is repeated (at most three
+    passes) while off by more than :data:`VOLUME_FIT_TOLERANCE`.  A fit that ends
+    within :data:`VOLUME_FIT_LIMIT` is kept and reported as unconverged in ``fit``;
+    farther off it raises :class:`SynthesisError`.
 
     Returns
     -------
-    shape, grid, mask, rho_rel, u, w
+    shape, grid, mask, rho_rel, u, w, fit
+        ``fit``: passes, the relative volume error reached, the tolerance, converged.
     """
     target = params.volume_ml * 1e3
     radius = _initial_radius(params)
@@ -450,16 +524,109 @@ def _fit_shape(params: SubjectParams, voxel_mm: float):
     if coarse > voxel_mm:
         shape = _shape_for_radius(params, radius)
         mask = _breast_mask(shape, _grid_for(shape, coarse))
-        radius *= (target / (mask.sum() * coarse**3)) ** (1 / 3)
-    for _ in range(3):
+        radius *= (target / max(mask.sum() * coarse**3, 1e-30)) ** (1 / 3)
+    err = float("inf")
+    passes = 0
+    while passes < 3:
+        passes += 1
         shape = _shape_for_radius(params, radius)
         grid = _grid_for(shape, voxel_mm)
         mask, rho_rel, u, w = _breast_mask(shape, grid, want_fields=True)
         vol = float(mask.sum()) * voxel_mm**3
-        if abs(vol / target - 1.0) <= 0.005:
+        err = vol / target - 1.0
+        if abs(err) <= VOLUME_FIT_TOLERANCE or vol == 0.0:
             break
         radius *= (target / vol) ** (1 / 3)
-    return shape, grid, mask, rho_rel, u, w
+    fit = {
+        "passes": passes,
+        "relative_volume_error": float(err),
+        "tolerance": VOLUME_FIT_TOLERANCE,
+        "converged": bool(abs(err) <= VOLUME_FIT_TOLERANCE),
+    }
+    if not abs(err) <= VOLUME_FIT_LIMIT:
+        raise SynthesisError(
+            f"the breast shape could not be scaled to volume_ml {params.volume_ml:g} mL at "
+            f"voxel_mm {voxel_mm:g} mm: after {passes} passes its voxel volume is off by "
+            f"{err:+.1%} (tolerance {VOLUME_FIT_TOLERANCE:.1%}, limit {VOLUME_FIT_LIMIT:.0%}); "
+            "use a finer --voxel or a larger --volume"
+        )
+    return shape, grid, mask, rho_rel, u, w, fit
+
+
+def _available_memory_bytes() -> float:
+    """Memory this process may plan to use: MemAvailable (Linux), else the physical memory."""
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return float(line.split()[1]) * 1024.0
+    except OSError:
+        pass
+    try:
+        return float(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+    except (ValueError, OSError, AttributeError):
+        return float("inf")
+
+
+def _max_voxel_mm(params: SubjectParams) -> float:
+    """Coarsest voxel that still resolves the skin: a voxel centre within ``skin_mm``.
+
+    The skin is the voxels whose centre lies less than ``skin_mm`` below the outer
+    surface; the outermost voxel centres lie half a voxel below it, so at
+    ``voxel_mm >= 2 skin_mm`` no voxel is skin (measured: 0 skin voxels at 3 mm for the
+    1.5 mm skin, one layer at 1.5-2.9 mm).
+    """
+    return 2.0 * params.skin_mm
+
+
+def check_voxel(params: SubjectParams, voxel_mm: float, *, surfaces: bool = False) -> dict:
+    """Refuse a voxel size the generator cannot use, before anything is allocated.
+
+    The coarse end is the skin (:func:`_max_voxel_mm`); the fine end is memory: the grid
+    size from the shape's first estimate (about 10 % added for the fit) times the bytes
+    held per voxel at the peak (:data:`_SYNTH_BYTES_PER_VOXEL`, and with ``surfaces``
+    :data:`_SURFACE_BYTES_PER_VOXEL` plus the meshes), against
+    :data:`_MEMORY_FRACTION` of the available memory.
+
+    Returns
+    -------
+    dict
+        ``grid_voxels`` (estimate), ``estimated_peak_gib``, ``memory_limit_gib``.
+    """
+    h = _finite("voxel_mm (--voxel)", voxel_mm, " of mm")
+    if not h > 0:
+        raise SynthesisError(f"voxel_mm (--voxel) must be positive, got {voxel_mm!r} mm")
+    hi = _max_voxel_mm(params)
+    if not h < hi:
+        raise SynthesisError(
+            f"voxel_mm (--voxel) {h:g} mm is too coarse: the skin is {params.skin_mm:g} mm "
+            f"thick and voxels of {hi:g} mm or more have no centre inside it (no skin, and "
+            f"the gland falls apart); use a voxel below {hi:g} mm (0.5 default, 1-2 for "
+            "quick tests)"
+        )
+    shape = _shape_for_radius(params, _initial_radius(params))
+    g = _grid_for(shape, h)
+    n = 1.1 * float(np.prod([float(k) for k in g.shape]))
+    per_voxel = _SYNTH_BYTES_PER_VOXEL[0 if round(1.0 / h) >= 2 else 1]
+    need = n * per_voxel
+    if surfaces:
+        need = max(need, n * _SURFACE_BYTES_PER_VOXEL + _SURFACE_FIXED_BYTES)
+    limit = _MEMORY_FRACTION * _available_memory_bytes()
+    gib = 2.0**30
+    if need > limit:
+        # the count scales as h^-3 (the fixed part aside): the finest voxel that fits
+        finest = h * (need / limit) ** (1.0 / 3.0)
+        raise SynthesisError(
+            f"voxel_mm (--voxel) {h:g} mm needs about {need / gib:.3g} GiB for a "
+            f"{params.volume_ml:.0f} mL breast ({n:.3g} voxels x ~{need / n:.0f} bytes held per "
+            f"voxel); the limit is {limit / gib:.3g} GiB ({_MEMORY_FRACTION:.0%} of the "
+            f"available memory): use voxel_mm of at least {finest:.2g} mm"
+        )
+    return {
+        "grid_voxels": int(n),
+        "estimated_peak_gib": need / gib,
+        "memory_limit_gib": limit / gib,
+    }
 
 
 # --------------------------------------------------------------------------- fields
@@ -681,6 +848,15 @@ def _assign_fgt(
     if n_g > n_max:
         n_g = n_max
         need = (target - 0.25 * (n_sep - sep_in_top[n_g])) / max(n_g, 1)
+        if need > 1.0 + 1e-9:  # even all-fgt100 falls short: the fraction cannot be reached
+            most = (n_g + 0.25 * (n_sep - sep_in_top[n_g])) / max(n_breast, 1)
+            raise SynthesisError(
+                f"glandular_fraction (--glandular) {params.glandular_fraction:g} cannot be "
+                f"reached in this {n_breast}-voxel breast: the region allowed to hold gland "
+                f"(inside the {params.skin_mm:g} mm skin, {params.fat_margin_mm:g} mm fat "
+                f"margin and {params.chest_wall_margin_mm:g} mm retromammary fat) holds at "
+                f"most {most:.3f}; ask for less, or a larger --volume or a finer --voxel"
+            )
         shift = float(np.clip((need - wbar) / (1.0 - wbar), 0.0, 1.0))
         f25, f75, f100 = ((1 - shift) * f25, (1 - shift) * f75, (1 - shift) * f100 + shift)
     n_g = min(n_g, len(s))
@@ -719,12 +895,21 @@ def synthesize(
         ``spacing_mm``, ``origin_mm`` so that the chest wall is the plane x = 0
         (first voxel centre at x = voxel/2).
     info : dict, only with ``return_info``
+        ... including ``volume_fit`` (passes, relative volume error, tolerance,
+        converged) of the shape scaling.
+
+    Raises
+    ------
+    SynthesisError
+        A voxel the generator cannot use (:func:`check_voxel`: at least twice the skin,
+        or a grid that does not fit in memory), a shape whose volume fit ends more
+        than 2 % off, a glandular fraction the gland region cannot hold.
     """
-    if not voxel_mm > 0:
-        raise SynthesisError(f"voxel_mm must be positive, got {voxel_mm}")
+    check_voxel(params, voxel_mm)
+    voxel_mm = float(voxel_mm)
     rng = np.random.default_rng(seed)
     rng_noise, rng_septa, rng_lobule = rng.spawn(3)
-    shape, grid, mask, rho_rel, u, w = _fit_shape(params, voxel_mm)
+    shape, grid, mask, rho_rel, u, w, fit = _fit_shape(params, voxel_mm)
     h = voxel_mm
     p = params
 
@@ -791,6 +976,7 @@ def synthesize(
         chest_wall_radius_mm=(float(shape.a_y), float(shape.a_z)),
         nipple_distance_mm=float(shape.length + p.nipple_height_mm),
         shape_zyx=list(grid.shape),
+        volume_fit=fit,
     )
     return vol, info
 
@@ -818,12 +1004,34 @@ def synthesize_phantom(
     -------
     SurfacePhantom
         Provenance records ``params``, ``seed``, ``voxel_mm``, the software
-        version, the surface options and measured figures.
-    """
-    from phantomgen.subject.surfaces import surfaces_from_labels
+        version, the surface options and measured figures (``surfaces_missing``:
+        levels with labels but no surface, ``volume_fit``).
 
+    Raises
+    ------
+    SynthesisError
+        As :func:`synthesize` (the memory check includes the surfaces), and when the
+        "breast", "interior" or (for a glandular fraction above 0) "fgt25" surface
+        comes out empty.
+    """
+    from phantomgen.subject.surfaces import SEED_LEVELS, surfaces_from_labels
+
+    check_voxel(params, voxel_mm, surfaces=True)
     vol, info = synthesize(params, voxel_mm, seed, return_info=True)
-    surfaces = surfaces_from_labels(vol, **surface_options)
+    options = {k: v for k, v in surface_options.items() if k != "return_info"}
+    surfaces, surface_info = surfaces_from_labels(vol, **options, return_info=True)
+    missing = _missing_surfaces(vol, surfaces, surface_options.get("levels", SEED_LEVELS))
+    # skin and fat always, the gland when asked for: without them the phantom is not the
+    # subject that was requested (fgt75 / fgt100 may be fragments; they are recorded)
+    required = {"breast", "interior"} | ({"fgt25"} if params.glandular_fraction > 0 else set())
+    lost = [name for name in missing if name in required]
+    if lost:
+        what = ", ".join(f"{name!r} ({missing[name]} voxels)" for name in lost)
+        raise SynthesisError(
+            f"the synthesized breast got no surface for {what}: at voxel_mm (--voxel) "
+            f"{voxel_mm:g} mm those labels are fragments smaller than the surfaces keep; use "
+            "a finer --voxel (0.5 default) or a larger --volume"
+        )
     provenance = {
         "source": "phantomgen.subject.synth",
         "software": {"phantomgen": __version__},
@@ -836,6 +1044,24 @@ def synthesize_phantom(
             "glandular_fraction": info["glandular_fraction"],
             "label_counts": {str(k): v for k, v in info["label_counts"].items()},
             "faces": {s.name: int(len(s.faces)) for s in surfaces},
+            # levels whose labels hold voxels but whose fragments made no surface
+            "surfaces_missing": sorted(missing),
+            # child components push_inside could not clear in its rounds (dropped), mm³
+            "dropped_component_volume_mm3": surface_info["dropped_component_volume_mm3"],
+            "volume_fit": info["volume_fit"],
         },
     }
     return SurfacePhantom(surfaces, vol, provenance)
+
+
+def _missing_surfaces(vol: LabelVolume, surfaces, levels) -> dict:
+    """{level name: voxels} of the levels with voxels in the labels but no surface."""
+    made = {s.name for s in surfaces}
+    labels = np.asarray(vol.labels)
+    counts = np.bincount(labels.reshape(-1), minlength=256)
+    out = {}
+    for lev in levels:  # a handful of tissue levels
+        n = int(counts[lev.lo : lev.hi + 1].sum())
+        if n and lev.name not in made:
+            out[lev.name] = n
+    return out

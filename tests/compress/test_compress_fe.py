@@ -37,6 +37,12 @@ def _box_phantom(size=40.0):
     return SurfacePhantom((Surface("breast", v, m.faces, "adipose", None),))
 
 
+def _footprint_mm2(surface):
+    """Area of a closed surface projected on z = const (each point is covered twice)."""
+    t = surface.vertices[surface.faces]
+    return 0.25 * np.abs(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])[:, 2]).sum()
+
+
 def _coupled_closed_form(s, mu, lam):
     """Lateral stretch and nominal stress of the coupled neo-Hookean between plates."""
     t = brentq(lambda t: mu * (t * t - 1) + lam * np.log(s * t * t), 1.0, 3.0, xtol=1e-14)
@@ -77,17 +83,29 @@ def test_cc_half_thickness_breast(breast, cc_half, tmp_path):
     assert abs(r["mesh_volume_change"]) < 5e-3
     assert r["max_abs_relative_volume_change"] < 5e-3
     assert r["inverted_elements"] == 0 and r["min_J"] > 0
-    assert r["plate_force_N"] > 0
+    # Measured on this seeded breast and mesh: 14.18 N, 3286 mm², stretch 2.59. The solve is
+    # deterministic and converged to 1e-8; the bands allow a few contact nodes to come or go
+    # (12 000 tets in 300 mL: ~6 mm edges, ~30 mm² per node, ~1 % of the patch), not a
+    # changed law, contact or mesher.
+    assert r["plate_force_N"] == pytest.approx(14.18, rel=0.02)
     assert r["support_force_N"] == pytest.approx(r["plate_force_N"], rel=1e-3)
-    assert r["contact_area_mm2"]["paddle"] > 1000.0
-    assert 0 < r["mean_contact_pressure_kpa"] < r["peak_contact_pressure_kpa"]
-    assert r["max_principal_stretch"] > 1.3
+    area = r["contact_area_mm2"]["paddle"]
+    assert area == pytest.approx(3286.0, rel=0.03)
+    # the mean pressure is force / area (N/mm² = 1000 kPa)
+    assert r["mean_contact_pressure_kpa"] == pytest.approx(1000 * r["plate_force_N"] / area)
+    assert r["mean_contact_pressure_kpa"] < r["peak_contact_pressure_kpa"]
+    assert r["max_principal_stretch"] == pytest.approx(2.59, rel=0.05)
     curve = r["force_thickness_curve"]
     assert np.all(np.diff(curve["paddle_force_N"]) > 0)  # force grows as the plates close
     assert curve["thickness_mm"][-1] == pytest.approx(target, abs=1e-6)
     validate_phantom(res.phantom)  # every carried surface closed, manifold, nested
     assert [s.name for s in res.phantom.surfaces] == [s.name for s in breast.surfaces]
-    assert r["materials"]["mean_fractions"]["glandular"] > 0.05
+    # the mesh's tissue shares against the surfaces' volumes (the glandular volume fraction
+    # 0.25 V25 + 0.5 V75 + 0.25 V100 over V_breast = 0.150): measured 0.156, +3.6 % as the
+    # tets are averaged unweighted
+    v = {s.name: s.volume_mm3 for s in breast.surfaces}
+    gland = (0.25 * v["fgt25"] + 0.5 * v["fgt75"] + 0.25 * v["fgt100"]) / v["breast"]
+    assert r["materials"]["mean_fractions"]["glandular"] == pytest.approx(gland, rel=0.06)
     # the written folder reads back; VTU and PNG are there
     write_fe_compression(res, tmp_path / "c")
     back = read_phantom(tmp_path / "c")
@@ -111,7 +129,10 @@ def test_fe_differs_from_simple_model_as_physics_says(breast, cc_half):
     simple_area = contact_area_mm2(
         simple.outer.vertices, simple.outer.faces, pad["point_mm"], [0, 0, 1]
     )
-    assert fe_area > 5 * simple_area
+    # the share of each model's footprint (its area projected on the plate) in contact:
+    # FE 0.451 (measured), the affine map's cap within the 0.5 mm tolerance 0.0076
+    assert fe_area / _footprint_mm2(res.phantom.outer) == pytest.approx(0.451, abs=0.03)
+    assert simple_area / _footprint_mm2(simple.outer) == pytest.approx(0.0076, abs=0.001)
     # the wall slides in its plane: the smoothed field leaves it by hundredths of a mm (its
     # spline spreads the FE's u_x = 0 over ±2 mm); only its rim, where the fine surface pokes
     # out of the coarsened mesh, follows the neighbouring side faces
@@ -127,7 +148,14 @@ def test_force_control_reaches_the_force(breast, cc_half):
     target = 0.6 * f_half
     r = compress_fe(breast, FEOptions(force_n=target, target_tets=12000)).record
     assert r["plate_force_N"] == pytest.approx(target, rel=0.011)
-    assert 0.5 * h < r["plate_separation_mm"] < h
+    # the half-thickness solve's force-thickness curve is monotone: the separation lies
+    # between its two steps around the target force, near their linear interpolation
+    # (measured 54.72 mm against 54.99: the curve is convex)
+    curve = res.record["force_thickness_curve"]
+    f, th = np.asarray(curve["paddle_force_N"]), np.asarray(curve["thickness_mm"])
+    k = int(np.searchsorted(f, target))
+    assert th[k] < r["plate_separation_mm"] < th[k - 1]
+    assert r["plate_separation_mm"] == pytest.approx(np.interp(target, f, th), abs=0.5)
     assert r["inverted_elements"] == 0
 
 

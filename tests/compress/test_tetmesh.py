@@ -170,7 +170,18 @@ def test_prepare_coarsens_and_keeps_volume():
     assert mesh_volume(vc, fc) > 0
     assert abs(rep["volume_relative_change"]) < 1e-6  # the normal offset restores it
     assert rep["volume_after_mm3"] == pytest.approx(mesh_volume(v, f), rel=1e-6)
-    assert 0 < rep["hausdorff_mm"] < 0.5 * 8.0
+    # Closed-form bracket on the sphere (R = 50; the fine vertices lie on it, its facets at most
+    # e = ρ²/(2R) = 0.015 mm inside, ρ <= 1.2 mm their circumradius): a coarse vertex at radius
+    # r is within e of |r - R| from the fine surface; a fine vertex is <= max(R - h, r_max - R)
+    # from the coarse surface, h the least distance of a coarse face's plane from the centre
+    # (the radial ray meets the star-shaped coarse surface there). Measured
+    # 0.263 <= 0.401 <= 0.626.
+    r, e = np.linalg.norm(vc, axis=1), 0.015
+    tri = vc[fc]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    h = np.einsum("ij,ij->i", n / np.linalg.norm(n, axis=1, keepdims=True), tri[:, 0])
+    lower, upper = np.abs(r - 50.0).max() - e, max(50.0 - h.min(), r.max() - 50.0)
+    assert lower <= rep["hausdorff_mm"] <= max(upper, lower + 2 * e)
     assert 0.8 * 8.0 < rep["median_edge_mm"] < 1.25 * 8.0
     assert rep["min_triangle_quality"] > 0.2
     assert rep["chest_wall_x_mm"] is None and rep["repaired"] is None

@@ -342,7 +342,9 @@ def test_synthetic_subject_tissue_order():
     med = {k: float(np.median(ct.values[near == k])) for k in (0, 1, 2, 5)}
     assert abs(med[0] - 9000.0) < 5.0
     assert med[2] < med[5] < med[1]
-    assert 9840.0 < med[2] < 10100.0  # adipose plus cupping
+    # adipose (9858) plus the median cupping of its voxels: measured 10010.7 (10010.6-10010.8
+    # for noise seeds 0-2); ±2 is 1.3 % of the 153 the cupping adds
+    assert med[2] == pytest.approx(10010.7, abs=2.0)
 
 
 def test_simulate_ct_file(tmp_path, nested_phantom):

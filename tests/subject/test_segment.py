@@ -485,7 +485,7 @@ def test_end_to_end_small_subject(small_subject, tmp_path):
     sc = res.record["scatter_correction"]
     assert sc["method"] == "adipose_fit" and abs(sc["adipose_level"] - 9858) < 6  # 9861.7
     assert steps[0] == ("denoise", 0, 13) and steps[-1] == ("done", 13, 13)
-    assert set(res.record["timing_s"]) >= {"denoise", "volumetric", "total"}
+    assert set(res.record["timings"]) >= {"denoise_s", "volumetric_s", "total_s"}
     assert len(res.record["threshold_signal"]["applied"]) == ct.shape[2]
     assert res.labels.labels.shape == ct.shape
     assert glandular_fraction(res.labels.labels) == res.record["result"]["glandular_fraction"]

@@ -30,7 +30,7 @@ TABLE_1 = (
     "Surface model generation",
 )
 
-#: The step names: progress names and ``timing_s`` keys of segmentation.json.
+#: The step names: progress names and (with ``_s``) ``timings`` keys of segmentation.json.
 NAMES = (
     "denoise",
     "breast_mask",
@@ -113,9 +113,10 @@ def test_run_steps_records_one_entry_per_step(keep):
         start.flip = True
 
 
-def _small_ct(seed=0):
+def _small_ct(seed=0, truth=False):
     """A tapering cylinder of adipose with glandular blobs, in air; slice axis 2 (64 x 64 x 24,
-    0.5 x 0.5 x 1 mm), chest wall (the widest slice) first."""
+    0.5 x 0.5 x 1 mm), chest wall (the widest slice) first; with ``truth`` also the breast
+    and gland masks it was made from."""
     rng = np.random.default_rng(seed)
     n, ns = 64, 24
     i, j = np.mgrid[:n, :n]
@@ -125,11 +126,12 @@ def _small_ct(seed=0):
     gland = ndimage.gaussian_filter(rng.random((n, n, ns)), (2, 2, 1)) > 0.52
     v = np.where(breast, np.where(gland, 10015.0, 9858.0), 9000.0)
     v = (v + rng.normal(0.0, 8.0, v.shape)).astype(np.float32)
-    return CTVolume(v, (0.5, 0.5, 1.0), metadata={"slice_axis": 2})
+    ct = CTVolume(v, (0.5, 0.5, 1.0), metadata={"slice_axis": 2})
+    return (ct, breast, gland & breast) if truth else ct
 
 
 def test_segment_volume_records_one_timing_and_progress_per_step():
-    ct = _small_ct()
+    ct, breast, gland = _small_ct(truth=True)
     calls = []
     res = sg.segment_volume(
         ct,
@@ -139,9 +141,9 @@ def test_segment_volume_records_one_timing_and_progress_per_step():
     )
     total = len(STEPS)
     assert calls == [(n, k, total) for k, n in enumerate(NAMES)] + [("done", total, total)]
-    timing = res.record["timing_s"]
-    assert list(timing) == [*NAMES, "total"]
-    assert timing["total"] == pytest.approx(sum(timing[n] for n in NAMES))
+    timing = res.record["timings"]
+    assert list(timing) == [f"{n}_s" for n in NAMES] + ["total_s"]
+    assert timing["total_s"] == pytest.approx(sum(timing[f"{n}_s"] for n in NAMES))
     # the record: the run's head, then each step's entries in step order, then the timing
     assert list(res.record) == [
         "source",
@@ -162,7 +164,7 @@ def test_segment_volume_records_one_timing_and_progress_per_step():
         "result",
         "surfaces",
         "evaluation",
-        "timing_s",
+        "timings",
     ]
     assert list(res.record["fgt_changes"]) == [
         "initial",
@@ -190,5 +192,11 @@ def test_segment_volume_records_one_timing_and_progress_per_step():
     ]
     lab = res.labels.labels
     assert lab.shape == ct.shape and set(np.unique(lab)) <= set(range(6))
-    assert (lab >= 3).any() and (lab == 2).any()  # the blobs are found, the rest is adipose
+    assert (lab == 2).any()  # adipose between the blobs
+    # against the masks the volume was made from (contrast 157 over noise 8): the breast
+    # measured 0.998; the blobs, below the rim the skin step takes, 0.852 (0.807 and 0.835
+    # for seeds 1 and 2: the region growing and volumetric steps widen them)
+    assert sg.dice(lab >= 1, breast) > 0.99
+    inner = lab >= 2
+    assert sg.dice((lab >= 3) & inner, gland & inner) > 0.8
     assert res.record["evaluation"] is None and res.phantom is None

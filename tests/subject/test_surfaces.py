@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy import integrate
+from scipy.stats import norm
 
 from phantomgen.core.folder import write_phantom
 from phantomgen.core.meshcheck import (
@@ -59,9 +61,15 @@ def test_axis_order_to_phantom_frame():
     vol = LabelVolume(lab, (1.0, 1.0, 1.0), (100.0, 200.0, 300.0))
     s = surfaces_from_labels(vol, simplify_tolerance_vox=None)[0]
     lo, hi = s.vertices.min(axis=0), s.vertices.max(axis=0)
-    assert hi[0] - lo[0] > 20 and hi[1] - lo[1] < 10 and hi[2] - lo[2] < 8
+    # 26 x 8 x 6 voxels (x, y, z): the level-0.5 set of a blurred wide face stays on the face
+    np.testing.assert_allclose(hi - lo, [26.0, 8.0, 6.0], atol=0.3)
     assert lo[0] == pytest.approx(301.5, abs=0.3) and lo[2] == pytest.approx(102.5, abs=0.3)
-    assert s.volume_mm3 > 0
+    # Closed form: the default blur (σ = 0.8 voxel) rounds each edge, taking D σ² per unit
+    # length, D = ∫₀^∞ Φ⁻¹(1 / (2 Φ(u))) du = 0.865 (the level 0.5 of a blurred quarter
+    # plane); 1248 - 88.6 = 1159 mm³, measured 1155 (the corners take the rest).
+    d = integrate.quad(lambda u: norm.ppf(0.5 / norm.cdf(u)), 0.0, 10.0)[0]
+    edges = 4 * (26.0 + 8.0 + 6.0)
+    assert s.volume_mm3 == pytest.approx(26 * 8 * 6 - d * 0.8**2 * edges, rel=0.01)
 
 
 @pytest.fixture(scope="module")

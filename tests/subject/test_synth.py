@@ -178,8 +178,13 @@ def test_power_spectrum_exponent():
     r = int(0.35 * min(np.ptp(zz), np.ptp(yy)))
     sl = w[cz - r : cz + r, cy - r : cy + r, xs]
     proj = w.sum(axis=2)[cz - r : cz + r, cy - r : cy + r]
-    assert 1.6 < _beta(sl, 1.0) < 4.0
-    assert 1.8 < _beta(proj, 1.0) < 4.0
+    # The Gaussian field's exponents are noise_beta - 1 = 1.85 in a slice and noise_beta =
+    # 2.85 in a projection (projection-slice theorem); the thresholded, weighted labels of this
+    # seeded subject measure 2.03 and 2.53. ±0.1 (5 %) is well below the seed-to-seed spread
+    # (seeds 1-3: 2.03-2.36 and 2.15-2.63), so a changed texture model shows.
+    assert p.noise_beta == pytest.approx(2.846, abs=1e-3)
+    assert _beta(sl, 1.0) == pytest.approx(2.03, abs=0.1)
+    assert _beta(proj, 1.0) == pytest.approx(2.53, abs=0.1)
 
 
 def test_power_law_noise_spectrum():

@@ -88,7 +88,9 @@ def threshold_signal(
     -------
     dict
         ``raw``, ``smoothed`` (moving average), ``fit``, ``applied``: (n_slices,)
-        float lists (NaN-free), ``valid``: (n_slices,) bool list, ``rule``.
+        float lists (NaN-free), ``valid``: (n_slices,) bool list, ``rule``; for
+        ``"isodata"`` also ``isodata`` (iterations, converged, last change, tolerance:
+        a centre still moving after ``max_iter`` is kept and reported, not hidden).
     """
     v = _last(values, slice_axis)
     m = _last(region, slice_axis)
@@ -100,12 +102,15 @@ def threshold_signal(
     if not valid.any():
         raise SegmentationError(
             "no slice has enough breast voxels for the histogram classifier "
-            f"(need {min_voxels}); the breast mask is empty or tiny"
+            f"(need {min_voxels}): the breast mask is empty or tiny; check that the CT shows "
+            "a breast in HU + 10000 and that --slice-axis names the scanner's slice axis"
         )
     if rule == "isodata":
         lo, hi = _group_extremes(s, x, ns)
         c = np.where(valid, 0.5 * (lo + hi), 0.0)
-        for _ in range(max_iter):  # the seed's iteration, all slices at once
+        done, iterations, change = False, 0, float("inf")
+        while not done and iterations < max_iter:  # the seed's iteration, all slices at once
+            iterations += 1
             below = x <= c[s]
             nl = np.bincount(s[below], minlength=ns)
             sl = np.bincount(s[below], weights=x[below], minlength=ns)
@@ -115,11 +120,17 @@ def threshold_signal(
                 ml = np.where(nl > 0, sl / np.maximum(nl, 1), c)
                 mr = np.where(nr > 0, sr / np.maximum(nr, 1), c)
             c_new = np.where(valid, 0.5 * (ml + mr), 0.0)
-            done = np.max(np.abs(c_new - c)) < tol
+            change = float(np.max(np.abs(c_new - c)))
+            done = change < tol
             c = c_new
-            if done:
-                break
         raw = c
+        # reported, never silent: an unconverged centre is still a usable threshold
+        isodata = {
+            "iterations": iterations,
+            "converged": bool(done),
+            "last_change": change,
+            "tolerance": float(tol),
+        }
     elif rule == "adipose_mode":
         lo, hi = np.percentile(x[:: max(1, x.size // 2_000_000)], [0.05, 99.95])
         nbin = int(np.ceil(hi - lo)) + 1
@@ -149,7 +160,8 @@ def threshold_signal(
     elif rule == "adipose_fit":
         if adipose_level is None:
             raise SegmentationError(
-                "rule 'adipose_fit' needs adipose_level (see adipose_cupping_fit)"
+                "threshold_signal(rule='adipose_fit') needs adipose_level (from "
+                "adipose_cupping_fit); pass it, or another rule (Python API only)"
             )
         a_lev = float(adipose_level)
         if adipose_sigma is None:
@@ -179,6 +191,8 @@ def threshold_signal(
     }
     if rule == "adipose_fit":
         out.update(adipose_level=a_lev, glandular_level=g_lev, sigma=[float(a) for a in sig])
+    if rule == "isodata":
+        out["isodata"] = isodata
     return out
 
 

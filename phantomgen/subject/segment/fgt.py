@@ -57,9 +57,11 @@ def fgt_levels(
     elif method == "level":
         if adipose_level is None or glandular_level is None or not glandular_level > adipose_level:
             raise SegmentationError(
-                "fgt_split 'level' needs adipose and glandular levels with G > A "
-                f"(got A={adipose_level}, G={glandular_level}); use threshold_rule "
-                "'adipose_fit' or fgt_split 'quantile'"
+                "the CT shows no glandular contrast: splitting the FGT by level needs "
+                f"adipose and glandular levels with G > A (got A={adipose_level}, "
+                f"G={glandular_level}); check that the CT is a breast CT in HU + 10000 with "
+                "fat / gland contrast, or split by histogram instead "
+                "(SegmentParams(fgt_split='quantile') in the Python API)"
             )
         a, g = float(adipose_level), float(glandular_level)
         edges = a + (g - a) * np.array([0.5, 0.5, 0.875])

@@ -65,17 +65,25 @@ def breast_mask(
     cand = v >= prethreshold
     n_c = int(cand.sum())
     if n_c == 0:
+        lo, hi = float(v.min()), float(v.max())
+        looks = (
+            "plain HU (air near -1000): add 10000 to every voxel"
+            if lo < -500 and hi < 5000
+            else "another scale (phantomgen expects HU + 10000: air ~9000, fat ~9900, water 10000)"
+        )
         raise SegmentationError(
-            f"no voxel is at or above the breast pre-threshold {prethreshold:g} "
-            f"(values span {float(v.min()):g}..{float(v.max()):g}); pass a lower "
-            f"breast_prethreshold, or check the CT number scale (phantomgen expects HU + 10000)"
+            f"no voxel is at or above the breast pre-threshold {prethreshold:g} (the CT's "
+            f"values span {lo:g}..{hi:g}, which looks like {looks}); pass a CT in HU + 10000, "
+            "as phantomgen ct writes it, or lower the pre-threshold "
+            "(SegmentParams.breast_prethreshold in the Python API)"
         )
     sample = v[cand]
     sample = sample[:: max(1, sample.size // 4_000_000)]
     if float(sample.max()) - float(sample.min()) <= 0:
         raise SegmentationError(
             f"the CT volume is constant above the pre-threshold (all {float(sample[0]):g}); "
-            f"there is no air/tissue contrast to find a breast in"
+            "there is no air/tissue contrast to find a breast in: check that the file is a "
+            "breast CT in HU + 10000"
         )
     t = otsu_threshold(sample)
     sp = tuple(float(s) for s in np.asarray(spacing_mm)[_plane_axes(slice_axis)])
@@ -89,8 +97,9 @@ def breast_mask(
     if n == 0:
         raise SegmentationError(
             f"no breast left after thresholding at {t:g} and opening with a disk of "
-            f"{opening_px:g} seed pixels; the breast is smaller than the opening disk, "
-            f"or the volume holds no breast: pass a smaller breast_opening_px"
+            f"{opening_px:g} seed pixels: the CT holds no breast, or one smaller than the disk "
+            "(check the file and its voxel spacing, which scales the disk; the disk is "
+            "SegmentParams.breast_opening_px in the Python API)"
         )
     if n > 1:
         sizes = np.bincount(lab.reshape(-1))

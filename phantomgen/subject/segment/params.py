@@ -187,27 +187,33 @@ class SegmentParams:
     def __post_init__(self):
         if self.threshold_rule not in _RULES:
             raise SegmentationError(
-                f"threshold_rule must be one of {_RULES}, got {self.threshold_rule!r}"
+                f"SegmentParams.threshold_rule must be one of {_RULES}, got {self.threshold_rule!r}"
             )
         if self.scatter_method not in ("adipose_fit", "seed"):
             raise SegmentationError(
-                f"scatter_method must be 'adipose_fit' or 'seed', got {self.scatter_method!r}"
+                "SegmentParams.scatter_method must be 'adipose_fit' or 'seed', got "
+                f"{self.scatter_method!r}"
             )
         if self.fgt_split not in ("quantile", "value", "level"):
             raise SegmentationError(
-                f"fgt_split must be 'quantile', 'value' or 'level', got {self.fgt_split!r}"
+                "SegmentParams.fgt_split must be 'quantile', 'value' or 'level', got "
+                f"{self.fgt_split!r}"
             )
         if int(self.denoise_iterations) < 0:
             raise SegmentationError(
-                f"denoise_iterations must be >= 0, got {self.denoise_iterations}"
+                f"SegmentParams.denoise_iterations must be >= 0, got {self.denoise_iterations}"
             )
         lv = tuple(int(v) for v in self.fgt_segment_levels)
         if len(lv) != 4 or not all(3 <= v <= 5 for v in lv):
-            raise SegmentationError(f"fgt_segment_levels must be 4 labels in 3..5, got {lv}")
+            raise SegmentationError(
+                f"SegmentParams.fgt_segment_levels must be 4 labels in 3..5, got {lv}"
+            )
         object.__setattr__(self, "fgt_segment_levels", lv)
         for name in ("breast_opening_px", "skin_std_radius_px", "ladder_max_px"):
             if not getattr(self, name) >= 0:
-                raise SegmentationError(f"{name} must be >= 0, got {getattr(self, name)}")
+                raise SegmentationError(
+                    f"SegmentParams.{name} must be >= 0, got {getattr(self, name)}"
+                )
 
     def to_dict(self) -> dict:
         """The fields by name (the ``params`` of ``segmentation.json``)."""

@@ -160,6 +160,7 @@ def segment_volume(
     Returns
     -------
     SegmentResult
+        Its record ends with ``timings``: ``{step}_s`` per step and ``total_s``.
 
     Raises
     ------
@@ -173,8 +174,9 @@ def segment_volume(
     if slice_axis is None or int(slice_axis) not in (0, 1, 2):
         raise SegmentationError(
             f"the CT volume names no slice axis (metadata['slice_axis'] = {slice_axis!r}); "
-            f"pass slice_axis=0, 1 or 2: the array axis along which the scanner's slices "
-            f"are stacked (0 for DICOM / ITK files, 2 for phantomgen.subject.ctsim volumes)"
+            "pass --slice-axis 0, 1 or 2 (slice_axis= in the Python API): the array axis "
+            "along which the scanner's slices are stacked (0 for DICOM / ITK files, 2 for "
+            "phantomgen ct volumes)"
         )
     slice_axis = int(slice_axis)
     v0, sp, org = _orient(ct, slice_axis)
@@ -192,8 +194,11 @@ def segment_volume(
         "scale": {"plane_factor": context.plane_factor, "slice_ratio": context.slice_ratio},
     }
     run = run_steps(STEPS, context, State(ct=v0), progress=progress, keep=keep_steps)
-    timing = {**run.timing_s, "total": float(sum(run.timing_s.values()))}
-    rec = {**head, **run.record, "timing_s": timing}
+    # every time measurement in one block, last (seconds, keys ending _s): the rest of the
+    # record is the same for the same inputs
+    timings = {f"{name}_s": t for name, t in run.timing_s.items()}
+    timings["total_s"] = float(sum(run.timing_s.values()))
+    rec = {**head, **run.record, "timings": timings}
     label_vol = run.state.label_volume
     phantom = run.state.phantom
     if phantom is not None:
@@ -274,6 +279,7 @@ def segment_file(
     rec["ct_metadata"] = {k: ct.metadata[k] for k in ("source", "seed") if k in ct.metadata}
     if truth is not None and not isinstance(truth, LabelVolume):
         rec["truth"] = str(truth)
+    rec["timings"] = rec.pop("timings")  # the time-dependent block stays last
     phantom = res.phantom or SurfacePhantom((), res.labels, _provenance(rec))
     write_phantom(phantom, out, extra={"segmentation.json": rec})
     return rec

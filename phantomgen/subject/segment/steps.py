@@ -230,7 +230,8 @@ def reduce_noise(c: Context, s: State) -> StepOutput:
     v0 = s.ct
     if float(np.ptp(v0)) == 0:
         raise SegmentationError(
-            f"the CT volume is constant (all {float(v0.flat[0]):g}); nothing to segment"
+            f"the CT volume is constant (all {float(v0.flat[0]):g}); nothing to segment: "
+            "check that the file is a breast CT"
         )
     # the noise is measured inside the unopened mask: tissue only, not the air
     rough, _ = breast_mask(
@@ -508,8 +509,8 @@ def compare_truth(c: Context, s: State) -> StepOutput:
         return StepOutput(record={"evaluation": None})
     if c.slice_axis != 2 or s.flip:
         raise SegmentationError(
-            "truth comparison needs a CT in the phantom frame (slice axis 2, chest wall "
-            "at the first slice), as phantomgen.subject.ctsim writes it"
+            "--truth needs a CT in the phantom frame (--slice-axis 2, chest wall at the "
+            "first slice), as phantomgen ct writes it; leave --truth out for other CTs"
         )
     labels = s.label_volume.labels
     t_grid = truth_on_grid(c.truth, labels.shape, c.spacing_mm, c.origin_mm)
