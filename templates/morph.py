@@ -304,6 +304,11 @@ def choose_templates(space: ShapeSpace, library: TemplateLibrary, coords, reques
     unknown = sorted(set(names) - set(library.names))
     if unknown:
         raise MorphError(f"unknown template(s) {unknown}; the library has {list(library.names)}")
+    if int(request.blend) > len(names):
+        raise MorphError(
+            f"blend (--blend) {request.blend} is more than the {len(names)} templates to choose "
+            f"from; use at most {len(names)}"
+        )
     c = np.zeros(space.n_modes)
     c[: len(coords)] = coords
     d2 = []

@@ -73,6 +73,9 @@ FE_BYTES_PER_TET = 16 * 1024
 #: Smallest ``surface_edge_mm``: the phantoms' surfaces have ~1 mm edges (marching cubes at
 #: ~1 mm), so a finer boundary cannot follow them closer and only multiplies the tets.
 MIN_SURFACE_EDGE_MM = 1.0
+#: Largest: the interior tets are ~4-6 mm, and a boundary of 10 mm edges already cuts the
+#: skin's curvature at the nipple; beyond it the mesher works for minutes on a meaningless mesh.
+MAX_SURFACE_EDGE_MM = 10.0
 #: Linear solvers of ``fem`` (:func:`fem.linear.make_linear_solver`).
 LINEAR_SOLVERS = ("auto", "direct", "pardiso", "scipy", "cg")
 # B-spline knot spacing of the carried displacement (mm): the kinks of the piecewise-linear FE
@@ -247,10 +250,13 @@ class FEOptions:
                 f"(1.3-1.6 GiB at 100 k) and a breast needs at least {lo} tets"
             )
         e = self.surface_edge_mm
-        if e is not None and not (_is_number(e) and np.isfinite(e) and e >= MIN_SURFACE_EDGE_MM):
+        if e is not None and not (
+            _is_number(e) and np.isfinite(e) and MIN_SURFACE_EDGE_MM <= e <= MAX_SURFACE_EDGE_MM
+        ):
             raise CompressionError(
-                f"surface_edge_mm (--surface-edge) must be at least {MIN_SURFACE_EDGE_MM:g} mm "
-                f"(the phantom's surfaces have ~1 mm edges) or left out, got {e!r}"
+                f"surface_edge_mm (--surface-edge) must be {MIN_SURFACE_EDGE_MM:g}-"
+                f"{MAX_SURFACE_EDGE_MM:g} mm (the phantom's surfaces have ~1 mm edges, the "
+                f"interior tets ~4-6 mm) or left out, got {e!r}"
             )
         if self.material_source not in ("surfaces", "labels"):
             raise CompressionError(

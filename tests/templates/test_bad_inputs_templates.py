@@ -1,5 +1,7 @@
 """Morph requests: the volume rescaling reports (or refuses) a fit that does not converge."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -60,3 +62,15 @@ def test_rescale_slightly_off_is_kept_and_recorded():
 def test_morph_request_refuses_out_of_range_and_non_finite(fields, match):
     with pytest.raises(MorphError, match=match):
         MorphRequest(**{"volume_ml": 600.0, "glandular_fraction": 0.2, **fields})
+
+
+def test_blend_beyond_the_library_is_refused():
+    """--blend 100 with 8 templates ran for minutes (blending every template); now refused."""
+    from templates import DEFAULT_REQUEST, load_library
+    from templates.morph import choose_templates
+
+    library = load_library()
+    space = library.shape_space
+    request = replace(DEFAULT_REQUEST, blend=len(library.names) + 1)
+    with pytest.raises(MorphError, match=rf"is more than the {len(library.names)} templates"):
+        choose_templates(space, library, np.zeros(2), request)
