@@ -167,3 +167,15 @@ def test_view_with_an_unknown_key_and_mesh_in_micrometres(tmp_path, capsys):
     m.export(tmp_path / "m.ply")
     assert main([*argv, "--path-length", str(tmp_path / "L.npy")]) == 2
     assert "is the mesh in µm?" in _err(capsys)
+
+
+@pytest.mark.parametrize("thickness", ["-5", "0", "nan", "5"])
+def test_run_checks_the_thickness_before_the_subject(tmp_path, thickness, monkeypatch, capsys):
+    import templates
+
+    def no_subject(*args, **kwargs):
+        raise AssertionError("the subject was made before the thickness was checked")
+
+    monkeypatch.setattr(templates, "morph", no_subject)
+    assert main(["run", "--out", str(tmp_path / "r"), "--thickness", thickness]) == 2
+    assert "thickness (--thickness) must be at least 20 mm" in _err(capsys)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import platform
 import time
 from collections.abc import Callable
@@ -20,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from phantomgen.compress.fe import FEOptions, compress_fe, write_fe_compression
-from phantomgen.compress.simple import compress_simple
+from phantomgen.compress.simple import MIN_THICKNESS_MM, compress_simple
 from phantomgen.core.atomic import (
     RUN_MARKER,
     atomic_write_bytes,
@@ -104,9 +105,20 @@ class RunConfig:
             raise RunConfigError(f"view must be 'cc' or 'mlo', got {self.view!r}")
         if int(self.dbt_binning) < 1:
             raise RunConfigError(f"dbt_binning must be >= 1, got {self.dbt_binning!r}")
+        # what can be checked without the breast is checked now, not after the subject
+        t = self.thickness_mm
+        if t is not None and not (
+            isinstance(t, (int, float)) and math.isfinite(t) and t >= MIN_THICKNESS_MM
+        ):
+            raise RunConfigError(
+                f"thickness (--thickness) must be at least {MIN_THICKNESS_MM:g} mm (clinical "
+                f"compressed thicknesses are ~20-90 mm), got {t!r}"
+            )
+        if self.compression == "fe":
+            self.fe_options()  # FEOptions checks the force and its own settings
 
     def fe_options(self) -> FEOptions:
-        base = self.fe or FEOptions(thickness_mm=1.0)
+        base = self.fe or FEOptions(thickness_mm=MIN_THICKNESS_MM)
         return replace(
             base, thickness_mm=self.thickness_mm, force_n=self.force_n, view=self.view.lower()
         )
