@@ -655,8 +655,9 @@ def mesh_arrays(vertices, faces, what: str = "mesh") -> tuple[np.ndarray, np.nda
     far = np.flatnonzero((np.abs(v) > MAX_COORDINATE_MM).any(axis=1))
     if len(far):
         raise MeshCheckError(
-            f"{what}: vertex {far[0]} is at {_fmt_point(v[far[0]])}, beyond ±{MAX_COORDINATE_MM:g}"
-            f" mm ({len(far)} of {len(v)} vertices); phantoms are in mm — is the mesh in µm?"
+            f"{what}: vertex {far[0]} has coordinates {_fmt_point(v[far[0]])}, beyond "
+            f"±{MAX_COORDINATE_MM:g} mm ({len(far)} of {len(v)} vertices); phantoms are in mm "
+            "— is the mesh in µm?"
         )
     if f.dtype.kind == "f":
         frac = np.flatnonzero(~(np.isfinite(f) & (f == np.round(f))).all(axis=1))
