@@ -34,6 +34,7 @@ from phantomgen.core.phantom import (
     PhantomFormatError,
     Surface,
     SurfacePhantom,
+    label_values,
 )
 from phantomgen.core.version import __version__
 
@@ -356,11 +357,7 @@ def _read_labels(path: Path, entry: dict) -> LabelVolume:
             f"{path}: label_volume 'labels' must map integer labels to names ({exc})"
         ) from exc
     names = names or dict(SEED_LABELS)
-    if data.dtype == np.uint8:  # a histogram, not a sort, of a large volume
-        present = np.flatnonzero(np.bincount(data.ravel(), minlength=256))
-    else:
-        present = np.unique(data)
-    unknown = [int(v) for v in present if int(v) not in names]
+    unknown = [int(v) for v in label_values(data) if int(v) not in names]
     if unknown:
         raise PhantomFormatError(
             f"{path}: label values {unknown[:5]} are not in the label table "

@@ -109,6 +109,17 @@ class Surface:
         return mesh_volume(self.vertices, self.faces)
 
 
+def label_values(labels: np.ndarray) -> np.ndarray:
+    """The distinct values of an integer label array, ascending.
+
+    A histogram for uint8 (a large volume in a fraction of a second), a sort otherwise.
+    """
+    labels = np.asarray(labels)
+    if labels.dtype == np.uint8:
+        return np.flatnonzero(np.bincount(labels.ravel(), minlength=256))
+    return np.unique(labels)
+
+
 @dataclass(frozen=True)
 class LabelVolume:
     """A voxel label volume (the segmentation or synthetic truth).

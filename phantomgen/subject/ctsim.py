@@ -55,7 +55,7 @@ import numpy as np
 from scipy import ndimage, sparse
 
 from phantomgen.core.errors import PhantomgenError
-from phantomgen.core.phantom import LabelVolume
+from phantomgen.core.phantom import LabelVolume, label_values
 from phantomgen.core.version import __version__
 from phantomgen.subject.ctvolume import CTVolume, write_ct
 
@@ -334,8 +334,7 @@ def simulate_ct(
     p = CTSimParams() if params is None else params
     lab = np.asarray(labels.labels)
     known = tissue_values(p)
-    present = np.unique(lab)
-    unknown = [int(v) for v in present if int(v) not in known]
+    unknown = [int(v) for v in label_values(lab) if int(v) not in known]
     if unknown:
         raise CTSimulationError(
             f"label values {unknown} have no CT number; simulate_ct knows the seed classes "

@@ -11,6 +11,7 @@ import math
 import numpy as np
 import pytest
 import trimesh
+from xray_fixtures import COARSE
 
 from phantomgen.core.errors import PhantomgenError
 from phantomgen.core.geometry import (
@@ -31,14 +32,6 @@ from phantomgen.xray.imaging import (
 )
 from phantomgen.xray.project import ProjectionError, path_lengths
 from phantomgen.xray.systems import PRESETS, ImagingSystem, load_system
-
-COARSE = ImagingSystem(
-    "coarse",
-    "phantomgen",
-    "test",
-    SystemGeometry("coarse", 650.0, 600.0, 1.0, 30.0, 3),
-    dm_pixel_mm=1.0,
-)
 
 
 def slab(thickness=40.0):

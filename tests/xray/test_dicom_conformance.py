@@ -14,17 +14,13 @@ import shutil
 import subprocess
 
 import numpy as np
+import pydicom
 import pytest
 import trimesh
+from xray_fixtures import COARSE
 
-from phantomgen.core.geometry import SystemGeometry
 from phantomgen.core.phantom import CompressionState, Surface, SurfacePhantom
-from phantomgen.xray.imaging import ExposureSettings, simulate, write_images
-from phantomgen.xray.systems import ImagingSystem
-
-pydicom = pytest.importorskip("pydicom")
-
-from phantomgen.xray.image_io import (  # noqa: E402
+from phantomgen.xray.image_io import (
     BREAST_PROJECTION_FOR_PRESENTATION,
     BREAST_PROJECTION_FOR_PROCESSING,
     DM_FOR_PRESENTATION,
@@ -33,15 +29,8 @@ from phantomgen.xray.image_io import (  # noqa: E402
     dicom_dataset,
     write_dicom,
 )
+from phantomgen.xray.imaging import ExposureSettings, simulate, write_images
 
-# 1 mm pixels and a 3-view ±15° sweep: each simulation takes well under a second.
-SMALL = ImagingSystem(
-    "small",
-    "phantomgen",
-    "conformance",
-    SystemGeometry("small", 650.0, 600.0, 1.0, 30.0, 3),
-    dm_pixel_mm=1.0,
-)
 VIEW_CODES = {"CC": "399162004", "MLO": "399368009"}
 
 
@@ -89,9 +78,9 @@ def written(tmp_path_factory):
         ("cc_dbt", _slab("CC", force_n=90.0), "dbt", "L"),
     )
     for name, phantom, mode, side in cases:
-        views, record = simulate(phantom, SMALL, mode, ExposureSettings(seed=7))
+        views, record = simulate(phantom, COARSE, mode, ExposureSettings(seed=7))
         d = tmp_path_factory.mktemp(name)
-        files = write_images(views, record, SMALL, d, laterality=side, subject_id="conf")
+        files = write_images(views, record, COARSE, d, laterality=side, subject_id="conf")
         out[name] = (d, [f for f in files if f.endswith(".dcm")], record)
     return out
 
@@ -173,7 +162,7 @@ def test_dm_headers_carry_the_simulation(written):
                 record["compression"]["angle_deg"]
             )
             sid, sod = float(ds.DistanceSourceToDetector), float(ds.DistanceSourceToPatient)
-            assert sod == pytest.approx(sid - SMALL.geometry.breast_support_gap_mm)
+            assert sod == pytest.approx(sid - COARSE.geometry.breast_support_gap_mm)
             assert float(ds.DistanceSourceToEntrance) == pytest.approx(sod - record["thickness_mm"])
             assert float(ds.EstimatedRadiographicMagnificationFactor) == pytest.approx(
                 sid / sod, rel=1e-9

@@ -4,6 +4,7 @@ import numpy as np
 import pydicom
 import pytest
 import trimesh
+from xray_fixtures import COARSE
 
 from phantomgen.core.geometry import SystemGeometry
 from phantomgen.core.phantom import CompressionState, Surface, SurfacePhantom
@@ -20,14 +21,6 @@ from phantomgen.xray.imaging import (
 )
 from phantomgen.xray.materials import linear_attenuation_per_mm
 from phantomgen.xray.systems import ImagingSystem
-
-COARSE = ImagingSystem(
-    "coarse",
-    "phantomgen",
-    "test",
-    SystemGeometry("coarse", 650.0, 600.0, 1.0, 30.0, 3),
-    dm_pixel_mm=1.0,
-)
 
 
 def slab(thickness=40.0, force_n=None):
