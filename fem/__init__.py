@@ -45,8 +45,11 @@ solve(problem, options=NewtonOptions(...) or any of its fields as keywords (step
       checkpoint=path, stop=callback) -> Result
     Result: displacement (n, 3) mm, plane_forces (p, 3) N, contact_area_mm2 (p,),
     contact_pressure_kpa (p, n), contact_nodes (p, n), reactions (n, 3) N,
-    boundary_forces {name: (3,) N}, J (m,), J_nodal (n,), pressure_kpa (m,),
-    cauchy_stress (m, 3, 3) kPa, energy µJ, history [per-step dict], converged, state_path.
+    boundary_forces {name: (3,) N}, J (m,), J_nodal (n,), pressure_kpa (m,) and
+    pressure_nodal_kpa (n,) (recovered: L2 projection onto P1, fem.recovery),
+    pressure_raw_kpa (m,) / pressure_nodal_raw_kpa (n,) (the raw nodal-J̄ field, which
+    oscillates at ν ≥ 0.499), cauchy_stress (m, 3, 3) kPa (with the recovered pressure),
+    energy µJ, history [per-step dict], converged, state_path.
     A failed solve raises FEMError with .result (last converged state) and .state_path.
 write_vtu(path, mesh, result, deformed=False); save_state / load_state (.npz).
 

@@ -30,7 +30,8 @@ def write_vtu(path, mesh, result=None, deformed: bool = False, extra_cell_data=N
     """Write the mesh (and a result's fields) as a VTU file (meshio).
 
     Point data: displacement (mm), reaction (N), J_nodal, contact_pressure_kpa (sum over
-    planes); cell data: material, J, pressure_kpa, cauchy_stress (9 components, kPa),
+    planes), pressure_nodal_kpa (recovered) and pressure_nodal_raw_kpa; cell data:
+    material, J, pressure_kpa (recovered), cauchy_stress (9 components, kPa),
     von_mises_kpa, plus any ``extra_cell_data`` given ({name: (m,) or (m, k) array}).
     ``deformed=True`` writes current instead of reference coordinates.
     """
@@ -46,6 +47,9 @@ def write_vtu(path, mesh, result=None, deformed: bool = False, extra_cell_data=N
         point_data["reaction"] = np.asarray(result.reactions)
         point_data["J_nodal"] = np.asarray(result.J_nodal)
         point_data["contact_pressure_kpa"] = np.asarray(result.contact_pressure_kpa).sum(axis=0)
+        for k in ("pressure_nodal_kpa", "pressure_nodal_raw_kpa"):
+            if getattr(result, k, None) is not None:
+                point_data[k] = np.asarray(getattr(result, k))
         s = np.asarray(result.cauchy_stress)
         dev = s - np.trace(s, axis1=1, axis2=2)[:, None, None] / 3 * np.eye(3)
         cell_data["J"] = [np.asarray(result.J)]
@@ -79,7 +83,11 @@ def save_state(path, result) -> None:
             "J_nodal",
             "pressure_kpa",
             "cauchy_stress",
+            "pressure_nodal_kpa",
+            "pressure_nodal_raw_kpa",
+            "pressure_raw_kpa",
         )
+        if getattr(result, k, None) is not None
     }
     meta = {
         "load": result.load,

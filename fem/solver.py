@@ -25,6 +25,7 @@ from .io import save_state
 from .linear import make_linear_solver
 from .material import NeoHookean, volumetric_part
 from .mesh import TetMesh
+from .recovery import nodal_projection, recover_pressure
 
 __all__ = ["NewtonOptions", "Problem", "Result", "solve"]
 
@@ -205,8 +206,23 @@ class Result:
     J_nodal : (n,) float
         Nodally averaged volume ratio (the one the volumetric energy uses).
     pressure_kpa : (m,) float
-        Volumetric pressure per tet (positive in tension), kPa.
+        Volumetric pressure per tet (positive in tension), kPa: the recovered (smoothed)
+        pressure, the element mean of ``pressure_nodal_kpa`` (see :mod:`fem.recovery`).
     cauchy_stress : (m, 3, 3) float, kPa
+        Deviatoric part from each tet's F plus ``pressure_kpa`` times the identity.
+    pressure_nodal_kpa : (n,) float
+        Recovered nodal pressure, kPa: the L2 projection (consistent mass) of the raw
+        element pressure onto continuous P1 fields (:func:`fem.recovery.recover_pressure`);
+        free of the checkerboard of the raw field at ν → 0.5.
+    pressure_nodal_raw_kpa : (n,) float
+        Raw nodal pressure U'(J̄_a)/V_a that the nodal formulation solves with (element
+        formulation: the volume-weighted nodal mean of the element pressures).  It
+        oscillates between neighbouring nodes at ν ≥ 0.499 (checkerboard); kept for
+        diagnostics.
+    pressure_raw_kpa : (m,) float
+        Raw element pressure: the element mean of ``pressure_nodal_raw_kpa`` (element
+        formulation: U'(J)/V of the tet), i.e. the ``pressure_kpa`` of fem before the
+        recovery.
     energy : float
         Stored energy, µJ (kPa·mm³).
     history : list of dict
@@ -237,6 +253,9 @@ class Result:
     state_path: str | None
     wall_time_s: float
     linear_solver: str
+    pressure_nodal_kpa: np.ndarray | None = None
+    pressure_nodal_raw_kpa: np.ndarray | None = None
+    pressure_raw_kpa: np.ndarray | None = None
 
 
 class _System:
@@ -496,10 +515,17 @@ def _result(system, cons_obj, u, load, active, ev, history, converged, state_pat
 
     _, al, be, *_ = element_part(F, system.mu, system.coupled)
     pe = ev["pe"] if ev is not None and "pe" in ev else np.zeros(system.m)
+    # stable pressure by post-processing (fem.recovery): the solution is not touched
+    if ev is not None and "pa" in ev:
+        pn_raw = ev["pa"]
+        pn, ps = recover_pressure(system.tets, system.V, n, p_nodal=pn_raw)
+    else:
+        pn_raw = nodal_projection(pe, system.tets, system.V, n)
+        pn, ps = recover_pressure(system.tets, system.V, n, p_elem=pe)
     FFt = np.einsum("mij,mkj->mik", F, F)
     sig = (system.mu / J)[:, None, None] * (
         al[:, None, None] * FFt + be[:, None, None] * np.eye(3)
-    ) + pe[:, None, None] * np.eye(3)
+    ) + ps[:, None, None] * np.eye(3)
     Ja = ev["Ja"] if ev is not None and "Ja" in ev else np.ones(n)
     return Result(
         displacement=_ro(u),
@@ -513,13 +539,16 @@ def _result(system, cons_obj, u, load, active, ev, history, converged, state_pat
         contact_pressure_kpa=_ro(cpress),
         J=_ro(J),
         J_nodal=_ro(Ja),
-        pressure_kpa=_ro(pe),
+        pressure_kpa=_ro(ps),
         cauchy_stress=_ro(sig),
         energy=float(ev["energy"]) if ev is not None and "energy" in ev else 0.0,
         history=list(history),
         state_path=state_path,
         wall_time_s=time.perf_counter() - t0,
         linear_solver=lin.name,
+        pressure_nodal_kpa=_ro(pn),
+        pressure_nodal_raw_kpa=_ro(pn_raw),
+        pressure_raw_kpa=_ro(pe),
     )
 
 
