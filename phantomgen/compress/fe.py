@@ -20,7 +20,7 @@ This is the only module of ``phantomgen`` that imports ``fem``.
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -37,7 +37,13 @@ from phantomgen.compress.simple import (  # MIN_RATIO: re-exported, shared by bo
     paddle_frame,
     volume_changes,
 )
-from phantomgen.compress.tetmesh import METHODS, TetMeshError, TetResult, tetrahedralize
+from phantomgen.compress.tetmesh import (
+    METHODS,
+    TetMeshError,
+    TetResult,
+    mesh_quality,
+    tetrahedralize,
+)
 from phantomgen.compress.tissue_mechanics import (
     BASE_TISSUES,
     MechanicsError,
@@ -297,6 +303,12 @@ class FEOptions:
             )
 
 
+def _readonly_copy(a: np.ndarray) -> np.ndarray:
+    a = np.array(a, dtype=np.float64, copy=True)
+    a.flags.writeable = False
+    return a
+
+
 def _is_number(x) -> bool:
     return isinstance(x, int | float | np.integer | np.floating) and not isinstance(x, bool)
 
@@ -345,7 +357,11 @@ def check_thickness(outer_vertices: np.ndarray, thickness_mm: float, axis: np.nd
 
 
 def chest_wall_nodes(nodes: np.ndarray, tol_mm: float) -> np.ndarray:
-    """Indices of the nodes on the chest-wall plane x = 0 (within ``tol_mm``)."""
+    """Indices of the nodes on the chest-wall plane x = 0 (within ``tol_mm``).
+
+    A fixed tolerance rejects meshes whose mesher left a wall node a little behind the plane
+    (TetGen: 0.18 mm on the default synthetic breast at 20 k tets); :func:`compress_fe` uses
+    :func:`snap_chest_wall`, which snaps such nodes onto the plane."""
     x = nodes[:, 0]
     if x.min() < -tol_mm or x.min() > tol_mm:
         raise CompressionError(
@@ -356,6 +372,109 @@ def chest_wall_nodes(nodes: np.ndarray, tol_mm: float) -> np.ndarray:
     if len(ids) < 3:
         raise CompressionError("the chest-wall face x = 0 has fewer than 3 mesh nodes")
     return ids
+
+
+#: Chest-wall snap (:func:`snap_chest_wall`): a boundary node within this fraction of the mean
+#: edge of its boundary triangles from x = 0 may be moved onto the wall (mesher noise: the
+#: surface coarsening before TetGen leaves nodes up to ~0.2 mm, ~3 % of a 7 mm edge, off it).
+WALL_SNAP_FRACTION = 0.25
+#: Nodes within this fraction of their local edge of x = 0 are on the wall as they are (the
+#: former fixed tolerance was 2 % of the median edge).
+WALL_ON_FRACTION = 0.02
+#: Largest angle (deg) between a wall triangle's outward normal and -x.
+WALL_FACE_MAX_ANGLE_DEG = 20.0
+
+
+def snap_chest_wall(nodes: np.ndarray, tets: np.ndarray, fraction: float = WALL_SNAP_FRACTION):
+    """Find the chest-wall face x = 0 of a tet mesh and snap its nodes onto the plane.
+
+    A boundary node within ``fraction`` x its local edge (the mean edge length of the
+    boundary triangles touching it) of x = 0 is a wall node when it lies behind the plane
+    (x < 0: nothing of the breast can), when it is on it already (within
+    :data:`WALL_ON_FRACTION` of its edge), or when every boundary triangle touching it faces
+    the wall (outward normal within :data:`WALL_FACE_MAX_ANGLE_DEG` of -x: a node inside
+    the wall face; the skin leaving the wall at its ring is not pulled onto it).  Wall nodes
+    get x = 0 exactly; the wall face is the boundary triangles facing the wall with three
+    wall nodes.
+
+    Parameters
+    ----------
+    nodes : (n, 3) float, mm
+    tets : (m, 4) int, positively oriented
+    fraction : float
+        Snap tolerance as a fraction of the local boundary edge.
+
+    Returns
+    -------
+    snapped : (n, 3) float
+        A copy of ``nodes`` with the wall nodes on x = 0.
+    wall : (k,) int64
+        The wall nodes (sorted).
+    info : dict
+        ``wall_nodes``, ``wall_faces``, ``wall_area_mm2``, ``snapped_nodes`` (moved by more
+        than 1e-9 mm), ``max_snap_mm``, ``fraction``.
+
+    Raises
+    ------
+    CompressionError
+        When there is no wall face (no boundary triangle within the tolerance of x = 0, e.g.
+        a phantom shifted off the plane by a few mm), when nodes lie behind the wall by more
+        than the tolerance, or when snapping would invert a tet.
+    """
+    x = np.asarray(nodes, dtype=np.float64)
+    t = np.asarray(tets, dtype=np.int64)
+    bf = boundary_faces(t)
+    tri = x[bf]
+    mean_edge = np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2).mean(axis=1)
+    count = np.bincount(bf.ravel(), minlength=len(x))
+    local = np.bincount(bf.ravel(), np.repeat(mean_edge, 3), len(x)) / np.maximum(count, 1)
+    nrm = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    area2 = np.linalg.norm(nrm, axis=1)
+    facing = nrm[:, 0] <= -np.cos(np.radians(WALL_FACE_MAX_ANGLE_DEG)) * area2
+    # nodes all of whose boundary triangles face the wall
+    not_facing = np.bincount(bf.ravel(), np.repeat(~facing, 3).astype(float), len(x))
+    inside_face = (count > 0) & (not_facing == 0)
+    px = x[:, 0]
+    near = (count > 0) & (np.abs(px) <= fraction * local)
+    wall_node = near & ((px < 0) | (px <= WALL_ON_FRACTION * local) | inside_face)
+    on = wall_node[bf].all(axis=1) & facing
+    xmin = float(px.min())
+    if not on.any():
+        raise CompressionError(
+            "the breast mesh has no chest-wall face at x = 0: no boundary triangle facing -x "
+            f"lies within {fraction:g} x its edge of the plane (the mesh's smallest x is "
+            f"{xmin:.2f} mm); phantoms must have their chest wall in the plane x = 0"
+        )
+    wall = np.flatnonzero(wall_node)
+    snapped = x.copy()
+    snapped[wall, 0] = 0.0
+    behind = snapped[:, 0] < -fraction * float(mean_edge.mean())
+    if behind.any():
+        raise CompressionError(
+            f"{int(behind.sum())} mesh nodes lie behind the chest wall x = 0 (down to "
+            f"{float(snapped[:, 0].min()):.2f} mm), beyond the snap tolerance: phantoms must "
+            "have their chest wall in the plane x = 0"
+        )
+    if len(wall) < 3:
+        raise CompressionError("the chest-wall face x = 0 has fewer than 3 mesh nodes")
+    if (signed_tet_volumes(snapped, t) <= 0).any():
+        raise CompressionError(
+            "snapping the chest-wall nodes onto x = 0 would invert tets: the mesh's wall face "
+            "is too far off the plane"
+        )
+    moved = np.abs(x[wall, 0])
+    return (
+        snapped,
+        wall,
+        {
+            "wall_nodes": int(len(wall)),
+            "wall_faces": int(on.sum()),
+            "wall_area_mm2": float(0.5 * area2[on].sum()),
+            "snapped_nodes": int((moved > 1e-9).sum()),
+            "max_snap_mm": float(moved.max()),
+            "fraction": float(fraction),
+        },
+    )
 
 
 def element_materials(phantom: SurfacePhantom, tet: TetResult, options: FEOptions):
@@ -391,10 +510,14 @@ def element_materials(phantom: SurfacePhantom, tet: TetResult, options: FEOption
     return ids, materials, base, mech
 
 
-def _problem(mesh, materials, options, axis, transverse, travel_each, za):
-    """The boundary-value problem: chest wall, plates closing by ``travel_each`` each."""
+def _problem(mesh, materials, options, axis, transverse, travel_each, za, chest=None):
+    """The boundary-value problem: chest wall, plates closing by ``travel_each`` each.
+
+    ``chest``: the chest-wall nodes (:func:`snap_chest_wall`); by default the nodes within
+    2 % of the median edge of x = 0 (:func:`chest_wall_nodes`)."""
     h = float(np.median(mesh.edge_length))
-    chest = chest_wall_nodes(mesh.nodes, 0.02 * h)
+    if chest is None:
+        chest = chest_wall_nodes(mesh.nodes, 0.02 * h)
     planes = [
         fem.RigidPlane(axis * za[0], axis, travel=axis * travel_each, name="support"),
         fem.RigidPlane(axis * za[1], -axis, travel=-axis * travel_each, name="paddle"),
@@ -1037,6 +1160,10 @@ def _compress_fe(phantom, options, progress, checkpoint) -> FECompressionResult:
         )
     except TetMeshError as exc:
         raise CompressionError(f"cannot mesh the outer surface {outer.name!r}: {exc}") from exc
+    # the mesher leaves wall nodes a little off x = 0: they are snapped onto it
+    snapped, chest, wall_snap = snap_chest_wall(tet.nodes, tet.tets)
+    if wall_snap["snapped_nodes"]:
+        tet = replace(tet, nodes=_readonly_copy(snapped), quality=mesh_quality(snapped, tet.tets))
     times["mesh_s"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
@@ -1061,7 +1188,7 @@ def _compress_fe(phantom, options, progress, checkpoint) -> FECompressionResult:
     if options.thickness_mm is not None:
         target_t = float(options.thickness_mm)
         problem, chest = _problem(
-            mesh, materials, options, axis, transverse, 0.5 * (height - target_t), za
+            mesh, materials, options, axis, transverse, 0.5 * (height - target_t), za, chest
         )
         res = _solve(problem, options, step_report, checkpoint)
         solves.append({"target_thickness_mm": target_t, "load_reached": res.load})
@@ -1077,6 +1204,7 @@ def _compress_fe(phantom, options, progress, checkpoint) -> FECompressionResult:
             step_report,
             checkpoint,
             solves,
+            chest,
         )
     times["solve_s"] = time.perf_counter() - t0
 
@@ -1170,6 +1298,7 @@ def _compress_fe(phantom, options, progress, checkpoint) -> FECompressionResult:
             squeeze=squeeze,
             repairs=repairs,
             solves=solves,
+            wall_snap=wall_snap,
         )
     )
     times["total_s"] = time.perf_counter() - t_all
@@ -1205,7 +1334,7 @@ def _compress_fe(phantom, options, progress, checkpoint) -> FECompressionResult:
 
 
 def _force_control(
-    mesh, materials, options, axis, transverse, za, height, report, checkpoint, solves
+    mesh, materials, options, axis, transverse, za, height, report, checkpoint, solves, chest=None
 ):
     """Plate separation at which the paddle force reaches ``options.force_n``.
 
@@ -1216,7 +1345,7 @@ def _force_control(
     target_f = float(options.force_n)
     t_min = MIN_RATIO * height
     problem, chest = _problem(
-        mesh, materials, options, axis, transverse, 0.5 * (height - t_min), za
+        mesh, materials, options, axis, transverse, 0.5 * (height - t_min), za, chest
     )
     res = _solve(
         problem, options, report, checkpoint, stop=lambda e: e["plane_forces"][1] >= target_f
@@ -1237,7 +1366,7 @@ def _force_control(
     pts = [(th[-1], fo[-1])]
     for _ in range(4):
         problem, chest = _problem(
-            mesh, materials, options, axis, transverse, 0.5 * (height - t_guess), za
+            mesh, materials, options, axis, transverse, 0.5 * (height - t_guess), za, chest
         )
         res = _solve(problem, options, report, checkpoint)
         f = float(res.plane_forces[1] @ -axis)
@@ -1308,6 +1437,102 @@ class FEOutcome:
     squeeze: dict
     repairs: dict
     solves: list
+    wall_snap: dict | None = None
+
+
+#: Quantiles of the nodal contact pressure in the record (area weighted): the quintile bounds
+#: of the clinical reference (:data:`CLINICAL`) and the robust peak.
+PRESSURE_QUINTILES = (0.2, 0.4, 0.6, 0.8)
+ROBUST_PEAK_QUANTILE = 0.99
+
+
+def _weighted_quantiles(values: np.ndarray, weights: np.ndarray, qs) -> list[float]:
+    """Quantiles of ``values`` under ``weights`` (each value holds the middle of its weight)."""
+    order = np.argsort(values)
+    v, w = values[order], weights[order]
+    cw = (np.cumsum(w) - 0.5 * w) / w.sum()
+    return [float(np.interp(q, cw, v)) for q in qs]
+
+
+def nodal_contact_pressures(x, faces, reactions, contact, normal):
+    """Contact pressure (kPa) and tributary area (mm²) of each node in contact with a plate.
+
+    Each boundary triangle (deformed positions ``x``) gives a third of its area, projected on
+    the plate, to each of its nodes; a node in contact gets the whole of it, from every
+    boundary triangle it belongs to (not only the triangles with all three nodes in contact:
+    dividing a rim node's force by those alone overstates the rim's pressure).  The
+    projection (|n_face · n_plate|) counts faces on the plate fully and a wall that leaves it
+    steeply (a box's side) not at all.  The pressure is the plate reaction's normal component
+    / the tributary area.
+
+    Parameters
+    ----------
+    x : (n, 3) float, mm
+    faces : (f, 3) int
+        Boundary triangles.
+    reactions : (n, 3) float, N
+        Support reactions (``fem.Result.reactions``).
+    contact : (n,) bool
+        The plate's contact set (``fem.Result.contact_nodes[i]``).
+    normal : (3,) float
+        The plate's normal, into the body.
+
+    Returns
+    -------
+    pressure_kpa, area_mm2 : (k,) float
+        Per node in contact (the order of ``np.flatnonzero(contact)``); nodes of zero
+        tributary area are left out.
+    """
+    x = np.asarray(x, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    nrm = np.asarray(normal, dtype=np.float64)
+    nrm = nrm / np.linalg.norm(nrm)
+    c = np.cross(x[f[:, 1]] - x[f[:, 0]], x[f[:, 2]] - x[f[:, 0]])
+    a = 0.5 * np.abs(c @ nrm)
+    trib = np.bincount(f.ravel(), np.repeat(a / 3.0, 3), len(x))
+    ids = np.flatnonzero(np.asarray(contact, bool))
+    area = trib[ids]
+    force = np.asarray(reactions, dtype=np.float64)[ids] @ nrm  # N, compressive > 0
+    keep = area > 0
+    return 1000.0 * force[keep] / area[keep], area[keep]
+
+
+def contact_pressure_summary(pressure_kpa: np.ndarray, area_mm2: np.ndarray) -> dict:
+    """Area-weighted quintiles, robust peak (99th percentile) and max of nodal pressures."""
+    p, a = np.asarray(pressure_kpa, float), np.asarray(area_mm2, float)
+    if p.size == 0 or a.sum() <= 0:
+        return {
+            "quintiles_kpa": [0.0] * len(PRESSURE_QUINTILES),
+            "robust_peak_kpa": 0.0,
+            "max_kpa": 0.0,
+            "nodes": 0,
+            "tributary_area_mm2": 0.0,
+        }
+    q = _weighted_quantiles(p, a, (*PRESSURE_QUINTILES, ROBUST_PEAK_QUANTILE))
+    return {
+        "quintiles_kpa": q[:-1],
+        "robust_peak_kpa": q[-1],
+        "max_kpa": float(p.max()),
+        "nodes": int(p.size),
+        "tributary_area_mm2": float(a.sum()),
+    }
+
+
+def contact_pressures(mesh, res, normals) -> list[dict]:
+    """:func:`contact_pressure_summary` per plate of an FE result (one dict per plane)."""
+    reactions = getattr(res, "reactions", None)
+    contact = getattr(res, "contact_nodes", None)
+    out = []
+    for i, nrm in enumerate(normals):
+        if reactions is None or contact is None:
+            out.append(contact_pressure_summary(np.zeros(0), np.zeros(0)))
+            continue
+        x = np.asarray(mesh.nodes) + np.asarray(res.displacement)
+        p, a = nodal_contact_pressures(
+            x, np.asarray(mesh.boundary_faces), reactions, np.asarray(contact)[i], nrm
+        )
+        out.append(contact_pressure_summary(p, a))
+    return out
 
 
 def _record(o: FEOutcome) -> dict:
@@ -1326,7 +1551,8 @@ def _record(o: FEOutcome) -> dict:
     paddle_f = float(np.asarray(res.plane_forces[1]) @ -axis)
     support_f = float(np.asarray(res.plane_forces[0]) @ axis)
     area = [float(a) for a in res.contact_area_mm2]
-    press = np.asarray(res.contact_pressure_kpa)
+    # per plate (support, paddle): nodal pressures from tributary areas
+    pressures = contact_pressures(mesh, res, (axis, -axis))
     za_fine = surfaces[0].vertices @ axis
     volumes = volume_changes(phantom.surfaces, surfaces)
     dominant = np.argmax(base, axis=1)
@@ -1355,7 +1581,19 @@ def _record(o: FEOutcome) -> dict:
         "support_force_N": support_f,
         "contact_area_mm2": {"support": area[0], "paddle": area[1]},
         "mean_contact_pressure_kpa": 1000.0 * paddle_f / area[1] if area[1] > 0 else 0.0,
-        "peak_contact_pressure_kpa": float(press.max()) if press.size else 0.0,
+        # the paddle's robust peak (99th percentile by area) and max of the nodal pressures
+        "peak_contact_pressure_kpa": pressures[1]["robust_peak_kpa"],
+        "max_contact_pressure_kpa": pressures[1]["max_kpa"],
+        "contact_pressure_kpa": {
+            "definition": (
+                "per contact node: plate reaction (normal) / tributary area (a third of each "
+                "boundary triangle's area projected on the plate); quintiles and robust peak "
+                "(99th percentile) weighted by tributary area; mean = force / contact area"
+            ),
+            "support": {"mean": 1000.0 * support_f / area[0] if area[0] > 0 else 0.0}
+            | pressures[0],
+            "paddle": {"mean": 1000.0 * paddle_f / area[1] if area[1] > 0 else 0.0} | pressures[1],
+        },
         "clinical_reference": CLINICAL,
         "mesh_volume_change": float(vol1.sum() / vol0.sum() - 1.0),
         "volumes": volumes,
@@ -1370,6 +1608,7 @@ def _record(o: FEOutcome) -> dict:
             "n_nodes": int(mesh.n_nodes),
             "n_tets": int(len(mesh.tets)),
             "chest_wall_nodes": int(len(chest)),
+            "chest_wall_snap": o.wall_snap,
             "quality": tet.quality,
             "parameters": tet.parameters,
         },

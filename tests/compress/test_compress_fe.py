@@ -371,3 +371,82 @@ def test_continuation_outside_the_mesh_keeps_the_chest_wall():
     line = np.stack([np.linspace(-2, 12, 57), np.zeros(57), np.full(57, 12.0)], axis=1)
     moved = line[:, 0] + extend_displacement(nodes, tets, u, line, wall_band_mm=10.0)[0][:, 0]
     assert np.all(np.diff(moved) > 0)
+
+
+def test_box_contact_pressures_are_the_uniform_closed_form(tmp_path):
+    """Between frictionless plates the box's contact pressure is uniform, -P / t²: every
+    tributary-area quintile, the robust peak (99 %) and the max of the nodal pressures are
+    that value, on both plates (the box's sides, at 90° to the plates, add no area)."""
+    table = tmp_path / "m.toml"
+    table.write_text(f'[law]\nform = "coupled"\n[tissues.adipose]\nE_kpa = {E}\nnu = {NU}\n')
+    res = compress_fe(
+        _box_phantom(40.0), FEOptions(thickness_mm=20.0, mechanics=str(table), target_tets=3000)
+    )
+    r = res.record
+    mu, lam = E / (2 * (1 + NU)), E * NU / ((1 + NU) * (1 - 2 * NU))
+    t, P = _coupled_closed_form(0.5, mu, lam)
+    exact = -P / t**2  # 2.918 kPa
+    for plate in ("support", "paddle"):
+        c = r["contact_pressure_kpa"][plate]
+        assert c["mean"] == pytest.approx(exact, rel=2e-3)
+        assert c["quintiles_kpa"] == pytest.approx([exact] * 4, rel=0.02)
+        assert c["robust_peak_kpa"] == pytest.approx(exact, rel=0.02)
+        assert c["max_kpa"] == pytest.approx(exact, rel=0.02)
+        assert c["tributary_area_mm2"] == pytest.approx((40 * t) ** 2, rel=2e-3)
+    assert r["peak_contact_pressure_kpa"] == r["contact_pressure_kpa"]["paddle"]["robust_peak_kpa"]
+    assert r["max_contact_pressure_kpa"] == r["contact_pressure_kpa"]["paddle"]["max_kpa"]
+    assert r["mesh"]["chest_wall_snap"]["snapped_nodes"] == 0
+
+
+def test_rim_nodes_get_their_whole_tributary_area():
+    """A uniform pressure p over a flat surface whose contact set ends inside it (as on a
+    breast, where the triangles at the patch's rim are nearly tangent to the plate and carry
+    load): each contact node carries p x its tributary area.  The nodal pressures from whole
+    tributary areas are p everywhere; the former definition (``fem``'s
+    ``contact_pressure_kpa``: force / the area of the faces with all three nodes in contact)
+    overshoots at the rim."""
+    from fem.contact import tributary_areas
+    from phantomgen.compress.fe import contact_pressure_summary, nodal_contact_pressures
+
+    k, h, p = 21, 2.0, 5.0
+    g = np.stack(np.meshgrid(np.arange(k) * h, np.arange(k) * h, indexing="ij"), -1)
+    x = np.c_[g.reshape(-1, 2), np.zeros(k * k)]
+    ids = np.arange(k * k).reshape(k, k)
+    a, b, c, d = (
+        ids[:-1, :-1].ravel(),
+        ids[1:, :-1].ravel(),
+        ids[:-1, 1:].ravel(),
+        ids[1:, 1:].ravel(),
+    )
+    faces = np.concatenate([np.c_[a, c, b], np.c_[b, c, d]])  # normals -z: the plate below
+    centre = x[:, :2].mean(axis=0)
+    contact = np.linalg.norm(x[:, :2] - centre, axis=1) <= 0.35 * k * h
+    normal = np.array([0.0, 0.0, 1.0])  # the plate's normal, into the body
+    trib = tributary_areas(x, faces)
+    reactions = np.zeros((k * k, 3))
+    reactions[contact, 2] = 1e-3 * p * trib[contact]  # N (kPa x mm² / 1000)
+    press, area = nodal_contact_pressures(x, faces, reactions, contact, normal)
+    np.testing.assert_allclose(press, p, rtol=1e-12)
+    s = contact_pressure_summary(press, area)
+    assert s["quintiles_kpa"] == pytest.approx([p] * 4, rel=1e-12)
+    assert s["robust_peak_kpa"] == pytest.approx(p, rel=1e-12)
+    # the former definition
+    full = faces[contact[faces].all(axis=1)]
+    a_full = tributary_areas(x, full)[contact]
+    old = 1000 * reactions[contact, 2] / a_full
+    assert old.max() > 1.4 * p  # a rim node with one full face of its six: up to 6 p
+    assert np.median(old) == pytest.approx(p)  # inside the patch it agrees
+
+
+@pytest.mark.slow
+def test_breast_peak_pressure_is_not_the_rim(cc_half):
+    """On the breast, the robust peak (99 % by tributary area) is below the former rim-biased
+    peak; the quintiles rise and bracket the mean."""
+    _, res = cc_half
+    r = res.record
+    c = r["contact_pressure_kpa"]["paddle"]
+    q = c["quintiles_kpa"]
+    assert np.all(np.diff(q) >= 0) and q[-1] <= c["robust_peak_kpa"] <= c["max_kpa"]
+    old = float(np.asarray(res.result.contact_pressure_kpa)[1].max())
+    assert r["peak_contact_pressure_kpa"] < old
+    assert q[0] < r["mean_contact_pressure_kpa"] < r["peak_contact_pressure_kpa"]
