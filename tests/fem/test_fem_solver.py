@@ -8,10 +8,11 @@ import platform
 import meshio
 import numpy as np
 import pytest
+from fem_problems import pressed_half_ellipsoid
 from scipy.optimize import brentq
 
 from fem import FEMError, NeoHookean, Problem, RigidPlane, TetMesh, load_state, solve, write_vtu
-from fem.mesh import box_mesh, half_ellipsoid_mesh, orient
+from fem.mesh import box_mesh, orient
 
 E_KPA, H = 5.0, 10.0
 
@@ -46,19 +47,6 @@ def pushed_cube(force_n):
     )
 
 
-def pressed_half_ellipsoid(nu, h=25.0):
-    """A half-ellipsoid (chest wall x = 0 on rollers) between plates that halve its height."""
-    mesh = half_ellipsoid_mesh((30.0, 40.0, h), n=3)
-    planes = [
-        RigidPlane((0, 0, -h), (0, 0, 1), (0, 0, h / 2), name="support"),
-        RigidPlane((0, 0, h), (0, 0, -1), (0, 0, -h / 2), name="paddle"),
-    ]
-    return Problem(
-        mesh,
-        {0: NeoHookean.from_E_nu(E_KPA, nu)},
-        rollers=[(np.flatnonzero(mesh.nodes[:, 0] < 1e-9), (1, 0, 0))],
-        planes=planes,
-    )
 
 
 def test_closed_form_reference_numbers():

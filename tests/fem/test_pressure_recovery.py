@@ -3,10 +3,11 @@ checkerboard at ν = 0.4999, and post-processing only (the solution is bit-ident
 
 import numpy as np
 import pytest
+from fem_problems import pressed_half_ellipsoid
 from scipy.optimize import brentq
 
 import fem.solver
-from fem import NeoHookean, Problem, RigidPlane, solve
+from fem import NeoHookean, Problem, solve
 from fem.mesh import box_mesh, half_ellipsoid_mesh
 from fem.recovery import (
     consistent_projection,
@@ -112,23 +113,11 @@ def test_homogeneous_compression_pressure_is_exact(volumetric):
 # ------------------------------------------------------------------ ν = 0.4999
 
 
-def _pressed_half_ellipsoid(nu, h=25.0):
-    mesh = half_ellipsoid_mesh((30.0, 40.0, h), n=3)
-    planes = [
-        RigidPlane((0, 0, -h), (0, 0, 1), (0, 0, h / 2), name="support"),
-        RigidPlane((0, 0, h), (0, 0, -1), (0, 0, -h / 2), name="paddle"),
-    ]
-    return Problem(
-        mesh,
-        {0: NeoHookean.from_E_nu(E_KPA, nu)},
-        rollers=[(np.flatnonzero(mesh.nodes[:, 0] < 1e-9), (1, 0, 0))],
-        planes=planes,
-    )
 
 
 @pytest.fixture(scope="module")
 def pressed():
-    pr = _pressed_half_ellipsoid(0.4999)
+    pr = pressed_half_ellipsoid(0.4999)
     # SuperLU: bitwise reproducible (threaded PARDISO can differ in the last bits run to run)
     return pr, solve(pr, linear="scipy")
 
