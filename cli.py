@@ -128,7 +128,8 @@ def cmd_compress(args) -> int:
     r = res.record
     print(
         f"compressed to {r['thickness_reached_mm']:.2f} mm with {r['plate_force_N']:.1f} N "
-        f"(mean contact pressure {r['mean_contact_pressure_kpa']:.2f} kPa, volume change "
+        f"(contact pressure mean {r['mean_contact_pressure_kpa']:.2f} kPa, 99th percentile "
+        f"{r['peak_contact_pressure_kpa']:.2f} kPa; volume change "
         f"{r['mesh_volume_change']:.2e}, min J {r['min_J']:.3f}, {r['mesh']['n_tets']} tets, "
         f"{r['timings']['wall_time_s']:.0f} s); wrote {args.out}"
     )
