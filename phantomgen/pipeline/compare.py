@@ -116,7 +116,8 @@ def gland_path_image(phantom: SurfacePhantom, view, weights: dict) -> np.ndarray
         g_par = weights.get(phantom.parent_material(s), 0.0)
         if g == g_par:
             continue
-        L = path_lengths(s.vertices, s.faces, view).astype(np.float64)
+        # validated where the compressed phantom was made (see stacked_path_lengths)
+        L = path_lengths(s.vertices, s.faces, view, check=False).astype(np.float64)
         out = (g - g_par) * L if out is None else out + (g - g_par) * L
     return out
 
@@ -145,7 +146,8 @@ def imaging_differences(
     table = {}
     px_area = float(np.prod(view.pixel_mm))
     for name, ph in (("simple", simple), ("fe", fe)):
-        breast = path_lengths(ph.outer.vertices, ph.outer.faces, view).astype(np.float64)
+        breast = path_lengths(ph.outer.vertices, ph.outer.faces, view, check=False)
+        breast = breast.astype(np.float64)
         gland = gland_path_image(ph, view, weights)
         gland = np.zeros_like(breast) if gland is None else gland
         images[f"breast_{name}"], images[f"gland_{name}"] = breast, gland

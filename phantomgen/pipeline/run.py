@@ -40,9 +40,9 @@ from phantomgen.xray.imaging import (
     imaging_frame,
     imaging_views,
     simulate,
+    stacked_path_lengths,
     write_images,
 )
-from phantomgen.xray.project import path_lengths
 from phantomgen.xray.systems import PRESETS as SYSTEM_PRESETS
 from phantomgen.xray.systems import ImagingSystem
 
@@ -143,7 +143,8 @@ def _digest(doc) -> str:
 
 def project_phantom(phantom: SurfacePhantom, view: View) -> dict[str, np.ndarray]:
     """Per-surface path lengths, (rows, cols) float32 mm each, keyed by surface name."""
-    return {s.name: path_lengths(s.vertices, s.faces, view) for s in phantom.surfaces}
+    lengths = stacked_path_lengths(phantom, view)
+    return {s.name: length for s, length in zip(phantom.surfaces, lengths, strict=True)}
 
 
 def save_projection(path: Path, lengths: dict[str, np.ndarray], view: View, meta: dict) -> None:

@@ -193,11 +193,17 @@ def beam_spectrum(system: ImagingSystem, mode: str, bin_kev: float = 1.0) -> Spe
 
 
 def stacked_path_lengths(phantom: SurfacePhantom, view: View) -> np.ndarray:
-    """(s, rows, cols) float32 path lengths, surfaces in phantom order, mm."""
+    """(s, rows, cols) float32 path lengths, surfaces in phantom order, mm.
+
+    The surface checks of :func:`path_lengths` are off: a phantom's surfaces are validated
+    where the phantom is read (:func:`~phantomgen.core.folder.read_phantom`) or made (the
+    compression stage validates what it carries), and checking them again before the first
+    view costs ~17 s on the default compressed breast; the O(n + m) array checks still run.
+    """
     out = []
     for s in phantom.surfaces:
         try:
-            out.append(path_lengths(s.vertices, s.faces, view))
+            out.append(path_lengths(s.vertices, s.faces, view, check=False))
         except ProjectionError as exc:
             raise ProjectionError(f"surface {s.name!r}: {exc}") from exc
     return np.stack(out)

@@ -133,6 +133,7 @@ def test_fe_differs_from_simple_model_as_physics_says(breast, cc_half):
     # FE 0.451 (measured), the affine map's cap within the 0.5 mm tolerance 0.0076
     assert fe_area / _footprint_mm2(res.phantom.outer) == pytest.approx(0.451, abs=0.03)
     assert simple_area / _footprint_mm2(simple.outer) == pytest.approx(0.0076, abs=0.001)
+    assert fe_area > 5 * simple_area
     # the wall slides in its plane: the smoothed field leaves it by hundredths of a mm (its
     # spline spreads the FE's u_x = 0 over ±2 mm); only its rim, where the fine surface pokes
     # out of the coarsened mesh, follows the neighbouring side faces
@@ -154,6 +155,7 @@ def test_force_control_reaches_the_force(breast, cc_half):
     curve = res.record["force_thickness_curve"]
     f, th = np.asarray(curve["paddle_force_N"]), np.asarray(curve["thickness_mm"])
     k = int(np.searchsorted(f, target))
+    assert 0.5 * h < r["plate_separation_mm"] < h
     assert th[k] < r["plate_separation_mm"] < th[k - 1]
     assert r["plate_separation_mm"] == pytest.approx(np.interp(target, f, th), abs=0.5)
     assert r["inverted_elements"] == 0
