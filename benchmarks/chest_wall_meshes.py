@@ -3,9 +3,11 @@
 The default synthetic subject (``phantomgen.subject.synth``: ``default_subject_params()``,
 600 mL, 20 % glandular, texture seed ``DEFAULT_SEED``, at 1 mm voxels as in the compression
 grid) is compressed CC to a 50 mm plate separation by the FE model (``compress_fe``) on
-TetGen meshes of about 5, 10, 20 and 40 k tets (tracker issue 16, item 3).  The mesher leaves
-a few chest-wall nodes off the plane x = 0 (0.18 mm behind it at 20 k), which the former
-fixed tolerance (2 % of the median edge) rejected; ``snap_chest_wall`` moves them onto it.
+TetGen meshes of about 5, 10, 20 and 40 k tets (tracker issue 16, item 3).  With the former
+surface coarsening (shortest-edge collapse) the mesher left chest-wall nodes off the plane
+x = 0 (0.18 mm behind it at 20 k), which the former fixed tolerance (2 % of the median edge)
+rejected, and cut the wall rim, so the carrying check refused the 5-20 k meshes for the wall
+pull; ``snap_chest_wall`` and the rim-keeping remeshing (``compress.tetmesh``) fix both.
 
 Per size: the tets, whether the former check (:func:`phantomgen.compress.fe.chest_wall_nodes`
 with 2 % of the median edge) accepts the unsnapped mesh, the snapped nodes and the largest

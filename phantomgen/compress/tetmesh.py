@@ -7,8 +7,8 @@ about 1 mm.  Meshing the fine surface directly would force 1 mm tets along the w
 to about the target edge length; only then is its interior filled with tets.
 
 * :func:`prepare_surface` — a quick watertight / manifold / winding check by edge
-  counting, an optional repair (trimesh), shortest-edge collapse (``igl.decimate``) to the
-  face count of equilateral triangles of the target edge, removal of flat valence-3
+  counting, an optional repair (trimesh), isotropic remeshing to the target edge that
+  keeps the chest-wall rim (``gpytoolbox.remesh_botsch``), removal of flat valence-3
   vertices, the chest wall (the flat face at the smallest x, x = 0 in a phantom) put back
   exactly on its plane, one normal offset that restores the enclosed volume, and the full
   :func:`phantomgen.core.meshcheck.surface_problems` check of the coarse result.  Near-
@@ -98,6 +98,8 @@ _VOLUME_TOL = 0.02
 _RESTORE_STEPS = 4
 _RESTORE_TOL = 1e-9
 _RESTORE_LIMIT = 1e-3
+#: Iterations of the isotropic remeshing (:func:`_remesh`; its default).
+_REMESH_ITERATIONS = 10
 #: Chest-wall vertices moved back onto their plane when within this fraction of edge_mm
 #: and on a coarse face whose normal is within this angle of -x.
 _SNAP_FRACTION = 0.1
@@ -106,6 +108,9 @@ _WALL_ANGLE_DEG = 5.0
 #: AMIPS energy at which its optimization stops (its default 10 takes 1.4–1.7x the time).
 _FTETWILD_EPSILON = 1e-3
 _FTETWILD_STOP_ENERGY = 20.0
+#: A kept fTetWild mesh with a dihedral angle below this is re-run at its default energy.
+_FTETWILD_RETRY_DIHEDRAL_DEG = 8.0
+_FTETWILD_DEFAULT_ENERGY = 10.0
 #: fTetWild is re-run with a rescaled edge when its count is off the target by more.
 _FTETWILD_COUNT_FACTOR = 1.4
 
@@ -378,14 +383,36 @@ def _distances(pts: np.ndarray, v: np.ndarray, f: np.ndarray) -> np.ndarray:
     return np.sqrt(np.maximum(d2, 0.0))
 
 
-def _decimate(v, f, target_faces: int) -> tuple[np.ndarray, np.ndarray]:
-    """Shortest-edge collapse to ``target_faces`` (libigl; midpoint placement, manifold-safe)."""
-    import igl
+def _wall_rim(f: np.ndarray, wall: np.ndarray) -> np.ndarray:
+    """(r, 2) edges bounding the chest-wall faces ``f[wall]`` (each in exactly one of them)."""
+    e = np.sort(f[wall][:, [[0, 1], [1, 2], [2, 0]]].reshape(-1, 2), axis=1)
+    edges, count = np.unique(e, axis=0, return_counts=True)
+    return edges[count == 1]
 
-    if target_faces >= 0.9 * len(f):
-        return v.copy(), f.copy()
-    out = igl.decimate(
-        np.asfortranarray(v), np.asfortranarray(f, dtype=np.int32), int(target_faces)
+
+def _remesh(v, f, edge_mm: float, rim: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """Isotropic remeshing to ``edge_mm`` with the chest-wall rim kept (gpytoolbox).
+
+    Botsch & Kobbelt's split / collapse / flip / tangential-relaxation iterations, projected
+    back onto the input (``gpytoolbox.remesh_botsch``).  The rim edges are feature edges:
+    they are split and collapsed only along the rim and their vertices stay on it, so the
+    coarse wall face keeps the breast's outline (a shortest-edge collapse cut the crease and
+    left the coarse wall face 1.6–6.6 mm inside it, median, at 5.4–10.8 mm edges).
+    """
+    import warnings
+
+    with warnings.catch_warnings():  # gpytoolbox 0.3 imports numpy.core (deprecated)
+        warnings.simplefilter("ignore", DeprecationWarning)
+        import gpytoolbox
+
+    kwargs = {} if rim is None or not len(rim) else {"feature_edges": rim.astype(np.int32)}
+    out = gpytoolbox.remesh_botsch(
+        np.array(v, np.float64, order="C"),  # writeable copies: the binding requires them
+        np.array(f, np.int32, order="C"),
+        i=_REMESH_ITERATIONS,
+        h=float(edge_mm),
+        project=True,
+        **kwargs,
     )
     return np.ascontiguousarray(out[0], np.float64), np.ascontiguousarray(out[1], np.int64)
 
@@ -530,9 +557,9 @@ def prepare_surface(
     -------
     vertices : (k, 3) float64 ndarray, mm
     faces : (g, 3) int64 ndarray
-        Closed, manifold, outward, self-intersection-free surface with about
-        ``area / (√3/4 · edge_mm²)`` faces (not decimated when the input is not finer than
-        that) and the input's enclosed volume.
+        Closed, manifold, outward, self-intersection-free surface with edges of about
+        ``edge_mm`` (not remeshed when the input has fewer than 1/0.9 times the faces of
+        equilateral triangles of that edge) and the input's enclosed volume.
     report : dict
         ``edge_mm``, ``faces_before``, ``faces_after``, ``target_faces``,
         ``volume_before_mm3``, ``volume_after_mm3``, ``volume_relative_change``,
@@ -554,15 +581,21 @@ def prepare_surface(
 
     Notes
     -----
-    Coarsening is shortest-edge collapse with midpoint placement (``igl.decimate``): it
-    gives near-equilateral triangles of about ``edge_mm`` everywhere, which TetGen needs to
-    avoid slivers.  (Quadric decimation, ``fast_simplification``, keeps the shape better but
-    leaves needle triangles along creases such as the chest-wall rim, and TetGen then makes
-    near-degenerate tets there.)  Midpoints lie inside a convex surface, so every vertex is
-    then moved out along its normal by one offset ``δ = ΔV / area`` (0.05–0.2 mm) that
-    restores the enclosed volume.  The chest wall (the flat face at the smallest x, x = 0 in
-    a phantom) stays flat: vertices of coarse faces facing −x within 5° and within
-    ``0.1 · edge_mm`` of that plane are put exactly on it (and keep their x in the offset).
+    Coarsening is isotropic remeshing (Botsch & Kobbelt 2004, ``gpytoolbox.remesh_botsch``,
+    projected onto the input): near-equilateral triangles of about ``edge_mm`` everywhere,
+    which TetGen needs to avoid slivers.  (Quadric decimation, ``fast_simplification``,
+    keeps the shape but leaves needle triangles along creases such as the chest-wall rim,
+    and TetGen then makes near-degenerate tets there.)  The rim of the chest wall (the flat
+    face at the smallest x, x = 0 in a phantom) is a feature line the remeshing keeps, so
+    the coarse wall face has the breast's outline: the shortest-edge collapse used before
+    (``igl.decimate``) cut the crease, leaving the wall face 8–21 % smaller and the
+    breast's own wall ring outside the tet mesh (``compress_fe`` then refused 5–20 k tet
+    meshes of the default breast for the wall pull; benchmarks/chest_wall_meshes.py).
+    Chords lie inside a convex surface, so every vertex is then moved out along its normal
+    by one offset ``δ`` that restores the enclosed volume (secant steps from ΔV / area;
+    0.1–0.4 mm).  The wall stays flat: vertices of coarse faces facing −x within 5° and
+    within ``0.1 · edge_mm`` of its plane are put exactly on it and keep their x in the
+    offset.
     """
     t0 = time.perf_counter()
     edge_mm = _positive(edge_mm, "edge_mm", " of mm")
@@ -574,8 +607,14 @@ def prepare_surface(
     wall, x0 = _wall_faces(v, f)
     has_wall = bool(wall.any()) and _area(v, f[wall]) > 0.01 * area
     problems: list[str] = []
+    rim = _wall_rim(f, wall) if has_wall else None
+    # at least 64 faces; a surface not finer than the target is kept as it is
+    edge_eff = min(edge_mm, float(np.sqrt(area / (64 * np.sqrt(3.0) / 4.0))))
     for grow in (1.0, 1.5, 2.25):  # retry finer if coarsening broke the surface
-        vc, fc = _decimate(v, f, int(target * grow))
+        if target >= 0.9 * len(f):
+            vc, fc = v.copy(), f.copy()
+        else:
+            vc, fc = _remesh(v, f, edge_eff / np.sqrt(grow), rim)
         vc, fc, n_valence3 = _drop_flat_valence3(vc, fc)
         snapped = _snap_wall(vc, fc, x0, _SNAP_FRACTION * edge_mm) if has_wall else None
         vc, offset = _restore_volume(vc, fc, vol0, snapped)
@@ -695,14 +734,14 @@ def _run_tetgen(v, f, h: float, min_dihedral_deg, max_radius_edge, n_est: float)
     return nodes, tets, opts
 
 
-def _run_ftetwild(v, f, h: float):
+def _run_ftetwild(v, f, h: float, stop_energy: float = _FTETWILD_STOP_ENERGY):
     """One fTetWild run with target edge ``h``; returns nodes, tets and the options used."""
     import pytetwild
 
     opts = {
         "edge_length_abs": float(h),
         "epsilon": _FTETWILD_EPSILON,
-        "stop_energy": _FTETWILD_STOP_ENERGY,
+        "stop_energy": float(stop_energy),
         "optimize": True,
         "num_threads": 1,
     }
@@ -726,8 +765,10 @@ def _ftetwild_near_target(v, f, h: float, n_target: float | None):
     h = 7.7 mm, 6.9 k at 8.3 mm), so when a run lands outside a factor
     :data:`_FTETWILD_COUNT_FACTOR` of ``n_target`` the edge is scaled by
     (count / target)^(1/3), and if that overshoots the other way, bisected geometrically;
-    the run closest to the target (in log count) is kept.  Returns nodes, tets, options and
-    the attempts ``[{"edge_mm", "n_tets"}]``, the kept one first.
+    the run closest to the target (in log count) is kept.  A kept mesh with a dihedral angle
+    below :data:`_FTETWILD_RETRY_DIHEDRAL_DEG` is re-run at fTetWild's default stop energy
+    (the raised one is 1.4-1.7x faster but leaves a sliver on some inputs).  Returns nodes,
+    tets, options and the attempts ``[{"edge_mm", "n_tets"}]``, the kept one first.
     """
     runs = [(h, *_run_ftetwild(v, f, h))]
     if n_target is not None:
@@ -744,8 +785,19 @@ def _ftetwild_near_target(v, f, h: float, n_target: float | None):
                 runs.append((h2, *_run_ftetwild(v, f, h2)))
         runs.sort(key=lambda run: abs(miss(run)))
     attempts = [{"edge_mm": float(e), "n_tets": int(len(t))} for e, _, t, _ in runs]
-    _, nodes, tets, opts = runs[0]
+    h_kept, nodes, tets, opts = runs[0]
+    if _min_dihedral(nodes, tets) < _FTETWILD_RETRY_DIHEDRAL_DEG:
+        # a sliver the optimization left at the raised stop energy: fTetWild's own default
+        # removes it (16 of 16 runs where 20 left 3.8-4.7 deg in 11 of 16, a 50 mm sphere)
+        nodes, tets, opts = _run_ftetwild(v, f, h_kept, stop_energy=_FTETWILD_DEFAULT_ENERGY)
+        attempts.insert(0, {"edge_mm": float(h_kept), "n_tets": int(len(tets))})
     return nodes, tets, opts, attempts
+
+
+def _min_dihedral(nodes, tets) -> float:
+    """Smallest dihedral angle (degrees) of a raw mesher output, oriented as `_finish` does."""
+    n, t = _finish(nodes, tets)
+    return float(dihedral_angles(n, t).min()) if len(t) else 0.0
 
 
 def _is_number(x) -> bool:

@@ -81,7 +81,9 @@ def test_smoothing_removes_the_kinks_between_tets(ball):
     """Across a shared tet face the FE gradient jumps; the carried field's does not."""
     nodes, tets = ball
     rng = np.random.default_rng(2)
-    u = _affine(nodes) + rng.normal(0.0, 0.2, nodes.shape)
+    # noise of 0.4 mm on ~4 mm tets: a gradient jump of order 0.1 at any face (0.2 mm gave
+    # 0.043 at this face of the remeshed ball, under the 0.05 the test needs to see a kink)
+    u = _affine(nodes) + rng.normal(0.0, 0.4, nodes.shape)
     # an interior face: the two tets with the most central shared face
     centre = np.argmin(np.linalg.norm(nodes[tets].mean(axis=1), axis=1))
     t0 = tets[centre]

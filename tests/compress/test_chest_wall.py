@@ -121,3 +121,37 @@ def test_boundary_faces_of_the_block_face_outward():
     n = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
     on_wall = (t[:, :, 0] == 0).all(axis=1)
     assert np.all(n[on_wall, 0] < 0)
+
+
+@pytest.fixture(scope="module")
+def voxel_breast():
+    """A 300 mL synthetic breast from 2 mm voxels: its wall rim is a voxel staircase."""
+    from phantomgen.subject.synth import SubjectParams, synthesize_phantom
+
+    p = SubjectParams.draw(3, volume_ml=300, glandular_fraction=0.2)
+    return synthesize_phantom(p, voxel_mm=2.0, seed=3)
+
+
+@pytest.mark.parametrize(
+    ("method", "n_tets"), [("tetgen", 2000), ("tetgen", 5000), ("ftetwild", 5000)]
+)
+def test_real_meshes_keep_the_wall_outline(voxel_breast, method, n_tets):
+    """TetGen and fTetWild meshes of a voxel breast: the wall is found and snapped, and its
+    face reaches the breast's own rim to within 1.5 voxels (the staircase there), so the
+    fine surface's wall ring lies on the mesh's wall.  Measured 2.2-2.5 mm; the coarsening
+    used before cut the crease: 5.7-10.1 mm at these sizes."""
+    import trimesh
+
+    from phantomgen.compress.tetmesh import _wall_faces, _wall_rim, tetrahedralize
+
+    v, f = np.asarray(voxel_breast.outer.vertices), np.asarray(voxel_breast.outer.faces)
+    wall, _ = _wall_faces(v, f)
+    rim = v[np.unique(_wall_rim(f, wall))]
+    rim[:, 0] = 0.0
+    tet = tetrahedralize(v, f, method=method, target_tets=n_tets)
+    nodes, wall_nodes, info = snap_chest_wall(tet.nodes, tet.tets)
+    assert info["wall_faces"] > 20 and info["max_snap_mm"] < WALL_SNAP_FRACTION * 12.0
+    bf = boundary_faces(np.asarray(tet.tets))
+    on = (nodes[bf][:, :, 0] == 0.0).all(axis=1)
+    _, dist, _ = trimesh.proximity.closest_point(trimesh.Trimesh(nodes, bf[on], process=False), rim)
+    assert dist.max() < 1.5 * 2.0

@@ -165,7 +165,13 @@ def test_prepare_coarsens_and_keeps_volume():
     area = trimesh.Trimesh(v, f).area
     vc, fc, rep = prepare_surface(v, f, edge_mm=8.0)
     assert rep["target_faces"] == faces_for_edge(area, 8.0)
-    assert abs(len(fc) / rep["target_faces"] - 1) < 0.02
+    # isotropic remeshing keeps edges in Botsch & Kobbelt's [4/5, 4/3] band around the target
+    # (measured 5th-95th percentile 0.79-1.28 h), slightly long on average: 7.5 % fewer faces
+    # than equilateral triangles of the target edge
+    tri = vc[fc]
+    edges = np.linalg.norm(tri[:, [1, 2, 0]] - tri, axis=2).ravel() / 8.0
+    assert 0.75 < np.percentile(edges, 5) and np.percentile(edges, 95) < 1.35
+    assert 0.9 < len(fc) / rep["target_faces"] < 1.0
     assert surface_problems(vc, fc) == []
     assert mesh_volume(vc, fc) > 0
     assert abs(rep["volume_relative_change"]) < 1e-6  # the normal offset restores it
@@ -196,6 +202,28 @@ def test_prepare_keeps_chest_wall_flat():
     on_wall = vc[:, 0] == 0.0
     assert on_wall.sum() == rep["chest_wall_snapped"]
     assert (vc[~on_wall, 0] > 0.1).all()  # nothing left just off the plane
+
+
+@pytest.mark.parametrize("edge_mm", [6.0, 12.0])
+def test_prepare_keeps_chest_wall_outline(edge_mm):
+    """The coarse wall face keeps the breast's outline (the rim is a feature line): its area
+    is the fine wall's to 1 % and every fine rim vertex lies within 0.1 edge of it.  The
+    shortest-edge collapse used before cut the crease (8-21 % of the default breast's wall
+    lost at 5-11 mm edges, benchmarks/chest_wall_meshes.py)."""
+    import trimesh
+
+    from phantomgen.compress.tetmesh import _area, _wall_faces, _wall_rim
+
+    v, f = half_ellipsoid(n=16)
+    wall, _ = _wall_faces(v, f)
+    vc, fc, rep = prepare_surface(v, f, edge_mm=edge_mm)
+    wall_c, _ = _wall_faces(vc, fc)
+    assert _area(vc, fc[wall_c]) == pytest.approx(_area(v, f[wall]), rel=0.01)
+    coarse_wall = trimesh.Trimesh(vc, fc[wall_c], process=False)
+    rim = np.unique(_wall_rim(f, wall))
+    assert len(rim) >= 32
+    _, dist, _ = trimesh.proximity.closest_point(coarse_wall, v[rim])
+    assert dist.max() < 0.1 * edge_mm
 
 
 def test_prepare_leaves_coarse_input_and_input_untouched():
@@ -426,3 +454,17 @@ def test_finer_boundary_follows_the_surface_closer():
     h_c = coarse.parameters["prepare"]["hausdorff_mm"]
     h_f = fine.parameters["prepare"]["hausdorff_mm"]
     assert h_f < 0.5 * h_c and len(fine.tets) > len(coarse.tets)
+
+
+def test_ftetwild_sliver_is_rerun_at_its_default_energy(tmp_path, monkeypatch):
+    """A kept fTetWild mesh with a dihedral angle under the retry bound is meshed again at
+    fTetWild's default stop energy (10) and the rerun recorded first in the attempts."""
+    from phantomgen.compress import tetmesh
+
+    monkeypatch.chdir(tmp_path)
+    v, f = ellipsoid((50.0, 50.0, 50.0), subdivisions=3)
+    monkeypatch.setattr(tetmesh, "_FTETWILD_RETRY_DIHEDRAL_DEG", 90.0)  # every mesh retried
+    res = tetrahedralize(v, f, method="ftetwild", target_tets=2500)
+    assert res.parameters["mesher_options"]["stop_energy"] == 10.0
+    assert len(res.parameters["ftetwild_attempts"]) >= 2
+    assert res.parameters["ftetwild_attempts"][0]["n_tets"] == res.quality["n_tets"]
