@@ -1,4 +1,4 @@
-"""Benchmark: fem's recovered pressure against felupe's locking-free MINI element.
+"""Benchmark: fem's recovered pressure and contact pressure against felupe's MINI element.
 
 Usage::
 
@@ -12,24 +12,40 @@ uncoupled neo-Hookean with K/2 (J − 1)²), solved with that benchmark's functi
 tol 1e-8) at each mesh size × ν.  The fields compared live on the mesh vertices:
 
 * ``mini``: felupe's P1 pressure field (``FieldsMixed`` field 1) at the vertices;
-* ``raw``: fem's ``Result.pressure_nodal_raw_kpa`` (U'(J̄_a)/V_a, the field before the
+* ``raw``: fem's ``Result.pressure_nodal_raw_kpa`` (U'(J̄_a)/V_a, the field before any
   recovery);
-* ``new``: fem's ``Result.pressure_nodal_kpa`` (``fem.recovery``: the consistent L2
-  projection of the element pressure onto P1, ``fem.recovery.PASSES`` = 1 cycle); and,
-  for the choice of the method, the variants ``lumped_1`` / ``lumped_2`` (one / two
-  volume-weighted element→node passes) and ``consistent_2`` (two cycles element mean →
-  projection).
+* ``new``: fem's ``Result.pressure_nodal_kpa`` (``fem.recovery.recover_pressure`` with its
+  defaults ``METHOD`` = "patch", ``PASSES`` = 1: Zienkiewicz–Zhu patch recovery of the
+  element pressure at interior nodes, consistent L2 projection at boundary nodes); and,
+  for the choice of the method, the variants ``consistent_1`` (the L2 projection
+  everywhere: fem before this change), ``consistent_2`` (two cycles of it),
+  ``patch_2`` (two cycles of the default), ``lumped_1`` / ``lumped_2`` (one / two
+  volume-weighted element→node passes).
 
-Per field: ``corr_mini`` (Pearson correlation with MINI over the vertices),
-``neighbour_corr`` (Pearson correlation of the two end values over all mesh edges, each
-edge counted both ways), ``std`` (kPa), ``p01`` / ``p99`` (1st / 99th percentile, kPa),
-each also as a ratio to MINI's (``range_ratio``: (p99 − p01) over MINI's).  Forces: the
-paddle force of fem and MINI, and their relative difference.  Timing: fem's ``solve``
-wall time with the recovery (``new``) and with it replaced by the raw field (``old``: the
-code before it), same process, best of ``--repeats``; the displacements and plane
-forces of both runs are compared bit for bit (``identity``; with threaded PARDISO two
-runs of the *same* code can differ in the last bits too, so ``new_vs_new`` is recorded,
-and ``--linear scipy`` (SuperLU) gives a reproducible solve).
+Per field: ``corr_mini`` (Pearson correlation with MINI over the vertices; also over the
+``interior`` and the ``boundary`` vertices apart), ``neighbour_corr`` (Pearson
+correlation of the two end values over all mesh edges, each edge counted both ways),
+``std`` (kPa), ``p01`` / ``p99`` (1st / 99th percentile, kPa), each also as a ratio to
+MINI's (``range_ratio``: (p99 − p01) over MINI's).  Forces: the paddle force of fem and
+MINI, and their relative difference.
+
+Contact pressure (``contact``, per plate): for both codes the nodal contact forces
+divided by tributary areas, ``phantomgen.compress.fe.nodal_contact_pressures`` (deformed
+boundary triangles, a third of each projected area per node, a node in contact gets the
+area of all its boundary triangles), summarised by ``contact_pressure_summary``
+(area-weighted quintiles, 99th-percentile robust peak, max).  fem: ``Result.reactions``
+and ``Result.contact_nodes``.  MINI: the penalty forces of felupe's ``ContactRigidPlane``
+at the converged state, −ε_n g n on every vertex with g < 0 (ε_n: the multiplier in
+effect, ``contact.multipliers.normal``; recomputed here from the contact's own kinematics
+rather than re-assembled, which would update the multiplier); their sum is checked
+against MINI's plate force (``force_sum_N``).  Relative differences fem / MINI − 1.
+
+Timing: fem's ``solve`` wall time with the default recovery (``new``) and with the
+recovery of fem before this change (``old``: ``method="consistent"``), same process, best
+of ``--repeats``; the displacements and plane forces of both runs are compared bit for
+bit (``identity``; with threaded PARDISO two runs of the *same* code can differ in the
+last bits too, so ``new_vs_new`` is recorded, and ``--linear scipy`` (SuperLU) gives a
+reproducible solve).  ``recovery_s``: the recovery alone per method, best of 5.
 
 Threads: 2 cores (set by ``fem_vs_felupe`` before numpy is imported).
 """
@@ -38,6 +54,7 @@ Threads: 2 cores (set by ``fem_vs_felupe`` before numpy is imported).
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import sys
 import time
@@ -52,7 +69,8 @@ from _env import record_header
 
 import fem
 import fem.solver
-from fem.recovery import PASSES, recover_pressure
+from fem.recovery import METHOD, PASSES, boundary_node_mask, recover_pressure
+from phantomgen.compress.fe import contact_pressure_summary, nodal_contact_pressures
 
 
 def _set_nu(nu: float) -> None:
@@ -67,7 +85,7 @@ def _edges(T: np.ndarray) -> np.ndarray:
     return np.unique(e, axis=0)
 
 
-def field_stats(p: np.ndarray, edges: np.ndarray, ref: np.ndarray | None) -> dict:
+def field_stats(p: np.ndarray, edges: np.ndarray, ref: np.ndarray | None, bnd=None) -> dict:
     a = np.concatenate([p[edges[:, 0]], p[edges[:, 1]]])
     b = np.concatenate([p[edges[:, 1]], p[edges[:, 0]]])
     out = {
@@ -75,10 +93,15 @@ def field_stats(p: np.ndarray, edges: np.ndarray, ref: np.ndarray | None) -> dic
         "std": float(p.std()),
         "p01": float(np.percentile(p, 1)),
         "p99": float(np.percentile(p, 99)),
+        "min": float(p.min()),
+        "max": float(p.max()),
         "mean": float(p.mean()),
     }
     if ref is not None:
         out["corr_mini"] = float(np.corrcoef(p, ref)[0, 1])
+        if bnd is not None:
+            out["corr_mini_interior"] = float(np.corrcoef(p[~bnd], ref[~bnd])[0, 1])
+            out["corr_mini_boundary"] = float(np.corrcoef(p[bnd], ref[bnd])[0, 1])
         out["std_ratio"] = out["std"] / float(ref.std())
         out["p01_ratio"] = out["p01"] / float(np.percentile(ref, 1))
         out["p99_ratio"] = out["p99"] / float(np.percentile(ref, 99))
@@ -89,30 +112,86 @@ def field_stats(p: np.ndarray, edges: np.ndarray, ref: np.ndarray | None) -> dic
 
 
 def run_mini(X, T, steps, tol):
-    """fvf.run_felupe (TetraMINI) plus its vertex pressure field."""
+    """fvf.run_felupe (TetraMINI) plus its vertex pressure, displacement and, per plate,
+    the nodal contact forces (N, on the body) at the converged state."""
     import felupe as fe
 
-    box = {}
-    orig = fe.FieldsMixed
+    box = {"contacts": []}
+    orig_f, orig_c = fe.FieldsMixed, fe.ContactRigidPlane
 
     def capture(*a, **k):
-        box["field"] = orig(*a, **k)
+        box["field"] = orig_f(*a, **k)
         return box["field"]
 
-    fe.FieldsMixed = capture
+    def capture_contact(*a, **k):
+        c = orig_c(*a, **k)
+        box["contacts"].append(c)
+        return c
+
+    fe.FieldsMixed, fe.ContactRigidPlane = capture, capture_contact
     try:
         out = fvf.run_felupe("breast", X, T, steps, tol, "mini", 1e4, True)
     finally:
-        fe.FieldsMixed = orig
-    p = np.asarray(box["field"][1].values).reshape(-1)[: len(X)]
-    return out, p
+        fe.FieldsMixed, fe.ContactRigidPlane = orig_f, orig_c
+    field = box["field"]
+    p = np.asarray(field[1].values).reshape(-1)[: len(X)]
+    u = np.asarray(field[0].values)[: len(X)]
+    forces = []
+    for c in box["contacts"]:
+        # ContactRigidPlane._evaluate's normal force, without its multiplier update
+        g, nrm, _ = c._kinematics(c._gap_vectors())
+        act = g < 0.0
+        f = np.zeros((len(X), 3))
+        f[c.points[act]] = -c.multipliers.normal * g[act, None] * nrm[act]
+        forces.append(f / fvf.MN_PER_N)
+    return out, p, u, forces
+
+
+def contact_compare(X, T, u_fem, r_fem, u_mini, f_mini, plates) -> list[dict]:
+    """Per plate: contact_pressure_summary of fem and MINI and their relative differences."""
+    faces = np.asarray(fem.TetMesh(X, T).boundary_faces)
+    out = []
+    for i, (name, _, nrm, _) in enumerate(plates):
+        pf, af = nodal_contact_pressures(
+            X + u_fem, faces, r_fem.reactions, np.asarray(r_fem.contact_nodes)[i], nrm
+        )
+        act = np.linalg.norm(f_mini[i], axis=1) > 0
+        pm, am = nodal_contact_pressures(X + u_mini, faces, f_mini[i], act, nrm)
+        sf, sm = contact_pressure_summary(pf, af), contact_pressure_summary(pm, am)
+
+        def rel(a, b):
+            return float(a / b - 1) if b else float("nan")
+
+        out.append(
+            {
+                "plate": name,
+                "fem": sf,
+                "mini": sm,
+                "mini_force_sum_N": float(f_mini[i].sum(axis=0) @ np.asarray(nrm)),
+                "fem_force_sum_N": float(
+                    np.asarray(r_fem.reactions)[np.asarray(r_fem.contact_nodes)[i]].sum(axis=0)
+                    @ np.asarray(nrm)
+                ),
+                "rel_diff": {
+                    "quintiles": [
+                        rel(a, b)
+                        for a, b in zip(sf["quintiles_kpa"], sm["quintiles_kpa"], strict=True)
+                    ],
+                    "robust_peak": rel(sf["robust_peak_kpa"], sm["robust_peak_kpa"]),
+                    "max": rel(sf["max_kpa"], sm["max_kpa"]),
+                    "tributary_area": rel(sf["tributary_area_mm2"], sm["tributary_area_mm2"]),
+                },
+            }
+        )
+    return out
 
 
 LINEAR = "auto"  # fem's linear solver (--linear)
 
 
-def run_fem(X, T, steps, tol, raw: bool):
-    """fvf.run_fem plus its Result; ``raw`` replaces the recovery by the raw field."""
+def run_fem(X, T, steps, tol, old: bool):
+    """fvf.run_fem plus its Result; ``old`` runs it with fem's former recovery (the
+    consistent L2 projection everywhere)."""
     box = {}
     orig_solve, orig_rec = fem.solve, fem.solver.recover_pressure
 
@@ -121,12 +200,9 @@ def run_fem(X, T, steps, tol, raw: bool):
         box["result"] = orig_solve(*a, **k)
         return box["result"]
 
-    def no_recovery(tets, V, n, p_nodal=None, p_elem=None, **_):
-        return p_nodal, p_nodal[tets].mean(axis=1)
-
     fem.solve = capture
-    if raw:
-        fem.solver.recover_pressure = no_recovery
+    if old:
+        fem.solver.recover_pressure = functools.partial(orig_rec, method="consistent")
     try:
         out = fvf.run_fem("breast", X, T, steps, tol)
     finally:
@@ -134,16 +210,19 @@ def run_fem(X, T, steps, tol, raw: bool):
     return out, box["result"]
 
 
+VARIANTS = (("consistent", 1), ("consistent", 2), ("patch", 2), ("lumped", 1), ("lumped", 2))
+
+
 def case(n_grid: int, nu: float, steps: int, tol: float, repeats: int) -> dict:
     _set_nu(nu)
     X, T = fvf.build_mesh("breast", n_grid)
     edges = _edges(T)
-    fel, p_mini = run_mini(X, T, steps, tol)
+    fel, p_mini, u_mini, f_mini = run_mini(X, T, steps, tol)
     runs = {"old": [], "new": []}
     res = {"old": [], "new": []}
     for _ in range(repeats):
         for tag in ("old", "new"):
-            o, r = run_fem(X, T, steps, tol, raw=tag == "old")
+            o, r = run_fem(X, T, steps, tol, old=tag == "old")
             runs[tag].append(o["solve_s"])
             res[tag].append((o, r))
     o_new, r_new = res["new"][-1]
@@ -172,18 +251,36 @@ def case(n_grid: int, nu: float, steps: int, tol: float, repeats: int) -> dict:
         "new_vs_new_max_du_mm": du(rr[0], rr[-1]) if len(rr) > 1 else None,
     }
     V = np.asarray(fem.TetMesh(X, T).volumes)
+    bnd = boundary_node_mask(T, len(X))
     raw = np.asarray(r_new.pressure_nodal_raw_kpa)
     fields = {
         "mini": field_stats(p_mini, edges, None),
-        "raw": field_stats(raw, edges, p_mini),
-        "new": field_stats(np.asarray(r_new.pressure_nodal_kpa), edges, p_mini),
+        "raw": field_stats(raw, edges, p_mini, bnd),
+        "new": field_stats(np.asarray(r_new.pressure_nodal_kpa), edges, p_mini, bnd),
     }
-    for method, k in (("lumped", 1), ("lumped", 2), ("consistent", 2)):
-        pk, _ = recover_pressure(T, V, len(X), p_nodal=raw, method=method, passes=k)
-        fields[f"{method}_{k}"] = field_stats(pk, edges, p_mini)
-    t = time.perf_counter()
-    recover_pressure(T, V, len(X), p_nodal=raw)
-    recovery_s = time.perf_counter() - t
+    recovery_s = {}
+    for method, k in ((METHOD, PASSES), *VARIANTS):
+        best = np.inf
+        for _ in range(5):
+            t = time.perf_counter()
+            pk, _ = recover_pressure(
+                T, V, len(X), p_nodal=raw, method=method, passes=k, nodes=X, boundary=bnd
+            )
+            best = min(best, time.perf_counter() - t)
+        recovery_s[f"{method}_{k}"] = best
+        if (method, k) != (METHOD, PASSES):
+            fields[f"{method}_{k}"] = field_stats(pk, edges, p_mini, bnd)
+        else:  # the Result's field is the default recovery, recomputed here
+            assert np.allclose(pk, r_new.pressure_nodal_kpa, rtol=1e-12, atol=1e-12)
+    contact = contact_compare(
+        X,
+        T,
+        np.asarray(r_new.displacement),
+        r_new,
+        u_mini,
+        f_mini,
+        fvf.problem_setup("breast", X)["plates"],
+    )
     f_fem = float(o_new["paddle_force_N"][2])
     f_mini = fel.get("paddle_force_N", [np.nan] * 3)[2]
     t_old, t_new = min(runs["old"]), min(runs["new"])
@@ -205,6 +302,8 @@ def case(n_grid: int, nu: float, steps: int, tol: float, repeats: int) -> dict:
             "new_all": runs["new"],
         },
         "recovery_s": recovery_s,
+        "n_boundary_nodes": int(bnd.sum()),
+        "contact": contact,
         "mini_wall_s": fel["wall_s"],
         "solution_bit_identical": identical,
         "identity": identity,
@@ -231,7 +330,8 @@ def main(argv=None) -> int:
     )
     rec.update(
         problem="fem_vs_felupe breast (half-ellipsoid 60x80x50 mm to 50 %), E = 5 kPa",
-        recovery=f'fem.recovery.recover_pressure (method="consistent", passes={PASSES})',
+        recovery=f'fem.recovery.recover_pressure (method="{METHOD}", passes={PASSES})',
+        old_recovery='fem.recovery.recover_pressure (method="consistent", passes=1)',
         cases=[],
         partial=True,
     )
@@ -252,15 +352,22 @@ def main(argv=None) -> int:
 
 def _brief(c: dict) -> dict:
     f = c["fields"]
+    pad = c["contact"][1]
     return {
         "n_tets": c["n_tets"],
         "nu": c["nu"],
         "corr_mini": {k: round(f[k]["corr_mini"], 3) for k in f if k != "mini"},
         "neighbour_corr": {k: round(f[k]["neighbour_corr"], 3) for k in f},
         "std_ratio": {k: round(f[k]["std_ratio"], 3) for k in f if k != "mini"},
-        "range_ratio": {k: round(f[k]["range_ratio"], 3) for k in f if k != "mini"},
-        "p01_p99_kpa": {k: [round(f[k]["p01"], 2), round(f[k]["p99"], 2)] for k in f},
+        "p01_p99_ratio": {
+            k: [round(f[k]["p01_ratio"], 3), round(f[k]["p99_ratio"], 3)] for k in f if k != "mini"
+        },
         "force_rel_diff": round(c["paddle_force_N"]["rel_diff"], 5),
+        "paddle_contact_rel_diff": {
+            "quintiles": [round(v, 3) for v in pad["rel_diff"]["quintiles"]],
+            "robust_peak": round(pad["rel_diff"]["robust_peak"], 3),
+            "max": round(pad["rel_diff"]["max"], 3),
+        },
         "solve_ratio_new_old": round(c["fem_solve_s"]["ratio"], 3),
         "bit_identical": c["solution_bit_identical"],
     }

@@ -46,7 +46,8 @@ solve(problem, options=NewtonOptions(...) or any of its fields as keywords (step
     Result: displacement (n, 3) mm, plane_forces (p, 3) N, contact_area_mm2 (p,),
     contact_pressure_kpa (p, n), contact_nodes (p, n), reactions (n, 3) N,
     boundary_forces {name: (3,) N}, J (m,), J_nodal (n,), pressure_kpa (m,) and
-    pressure_nodal_kpa (n,) (recovered: L2 projection onto P1, fem.recovery),
+    pressure_nodal_kpa (n,) (recovered: patch recovery inside, L2 projection onto P1 on the
+    boundary, fem.recovery),
     pressure_raw_kpa (m,) / pressure_nodal_raw_kpa (n,) (the raw nodal-J̄ field, which
     oscillates at ν ≥ 0.499), cauchy_stress (m, 3, 3) kPa (with the recovered pressure),
     energy µJ, history [per-step dict], converged, state_path.

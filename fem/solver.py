@@ -211,9 +211,10 @@ class Result:
     cauchy_stress : (m, 3, 3) float, kPa
         Deviatoric part from each tet's F plus ``pressure_kpa`` times the identity.
     pressure_nodal_kpa : (n,) float
-        Recovered nodal pressure, kPa: the L2 projection (consistent mass) of the raw
-        element pressure onto continuous P1 fields (:func:`fem.recovery.recover_pressure`);
-        free of the checkerboard of the raw field at ν → 0.5.
+        Recovered nodal pressure, kPa, from the raw element pressure
+        (:func:`fem.recovery.recover_pressure`): Zienkiewicz–Zhu patch recovery at interior
+        nodes, the L2 projection (consistent mass) onto continuous P1 fields at boundary
+        nodes; free of the checkerboard of the raw field at ν → 0.5.
     pressure_nodal_raw_kpa : (n,) float
         Raw nodal pressure U'(J̄_a)/V_a that the nodal formulation solves with (element
         formulation: the volume-weighted nodal mean of the element pressures).  It
@@ -516,12 +517,13 @@ def _result(system, cons_obj, u, load, active, ev, history, converged, state_pat
     _, al, be, *_ = element_part(F, system.mu, system.coupled)
     pe = ev["pe"] if ev is not None and "pe" in ev else np.zeros(system.m)
     # stable pressure by post-processing (fem.recovery): the solution is not touched
+    where = {"nodes": system.X, "boundary": pb.mesh.boundary_nodes}
     if ev is not None and "pa" in ev:
         pn_raw = ev["pa"]
-        pn, ps = recover_pressure(system.tets, system.V, n, p_nodal=pn_raw)
+        pn, ps = recover_pressure(system.tets, system.V, n, p_nodal=pn_raw, **where)
     else:
         pn_raw = nodal_projection(pe, system.tets, system.V, n)
-        pn, ps = recover_pressure(system.tets, system.V, n, p_elem=pe)
+        pn, ps = recover_pressure(system.tets, system.V, n, p_elem=pe, **where)
     FFt = np.einsum("mij,mkj->mik", F, F)
     sig = (system.mu / J)[:, None, None] * (
         al[:, None, None] * FFt + be[:, None, None] * np.eye(3)
