@@ -83,18 +83,20 @@ def test_cc_half_thickness_breast(breast, cc_half, tmp_path):
     assert abs(r["mesh_volume_change"]) < 5e-3
     assert r["max_abs_relative_volume_change"] < 5e-3
     assert r["inverted_elements"] == 0 and r["min_J"] > 0
-    # Measured on this seeded breast and mesh: 14.18 N, 3286 mm², stretch 2.59. The solve is
-    # deterministic and converged to 1e-8; the bands allow a few contact nodes to come or go
-    # (12 000 tets in 300 mL: ~6 mm edges, ~30 mm² per node, ~1 % of the patch), not a
-    # changed law, contact or mesher.
-    assert r["plate_force_N"] == pytest.approx(14.18, rel=0.02)
+    # Measured on this seeded breast and mesh: 14.23 N, 3205 mm², stretch 2.21 (with the
+    # rim-keeping surface remeshing; the former shortest-edge collapse gave 14.18 N, 3286 mm²,
+    # 2.59 — its cut crease held the most stretched tet). The solve is deterministic and
+    # converged to 1e-8; the bands allow a few contact nodes to come or go (12 000 tets in
+    # 300 mL: ~6 mm edges, ~30 mm² per node, ~1 % of the patch), not a changed law, contact
+    # or mesher.
+    assert r["plate_force_N"] == pytest.approx(14.23, rel=0.02)
     assert r["support_force_N"] == pytest.approx(r["plate_force_N"], rel=1e-3)
     area = r["contact_area_mm2"]["paddle"]
-    assert area == pytest.approx(3286.0, rel=0.03)
+    assert area == pytest.approx(3205.0, rel=0.03)
     # the mean pressure is force / area (N/mm² = 1000 kPa)
     assert r["mean_contact_pressure_kpa"] == pytest.approx(1000 * r["plate_force_N"] / area)
     assert r["mean_contact_pressure_kpa"] < r["peak_contact_pressure_kpa"]
-    assert r["max_principal_stretch"] == pytest.approx(2.59, rel=0.05)
+    assert r["max_principal_stretch"] == pytest.approx(2.21, rel=0.05)
     curve = r["force_thickness_curve"]
     assert np.all(np.diff(curve["paddle_force_N"]) > 0)  # force grows as the plates close
     assert curve["thickness_mm"][-1] == pytest.approx(target, abs=1e-6)
