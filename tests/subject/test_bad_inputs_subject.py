@@ -133,11 +133,15 @@ def test_segmentation_messages_name_what_the_cli_user_can_do():
     from phantomgen.subject.segment import breast_mask, segment_volume
 
     hu = np.full((8, 8, 4), -1000.0, np.float32)
-    hu[2:6, 2:6] = -100.0  # fat in plain HU: nothing reaches 8000
+    hu[2:6, 2:6] = -100.0  # fat in plain HU
+    # by default the pre-threshold comes from the histogram's levels, on any scale
+    mask, _ = breast_mask(hu, opening_px=0, spacing_mm=(0.5, 0.5, 1.0), slice_axis=2)
+    assert mask.sum() == 64 and mask[2:6, 2:6].all()
+    # a number is a CT number on the CT's own scale: 8000 is above all of plain HU
     with pytest.raises(PhantomgenError, match="pre-threshold") as err:
-        breast_mask(hu, spacing_mm=(0.5, 0.5, 1.0), slice_axis=2)
+        breast_mask(hu, prethreshold=8000.0, spacing_mm=(0.5, 0.5, 1.0), slice_axis=2)
     msg = str(err.value)
-    assert "plain HU" in msg and "add 10000" in msg
+    assert "-1000..-100" in msg and "leave it unset" in msg
     assert "(SegmentParams.breast_prethreshold in the Python API)" in msg
     with pytest.raises(PhantomgenError, match=r"--slice-axis 0, 1 or 2"):
         segment_volume(CTVolume(hu + 10000.0, (0.5, 0.5, 1.0)))

@@ -300,8 +300,13 @@ def test_breast_mask_of_a_disk_and_errors():
     v2[5:10, 5:10, :] = 9858.0
     m2, _ = sg.breast_mask(v2, spacing_mm=sp)
     assert not m2[5:10, 5:10].any()
+    # the default pre-threshold follows the CT's levels: the same mask 5000 lower; a number
+    # is a CT number of the CT's own scale
+    m3, t3 = sg.breast_mask(v - 5000.0, spacing_mm=sp, opening_px=20)
+    np.testing.assert_array_equal(m3, m)
+    assert t3 == pytest.approx(t - 5000.0, abs=0.01)
     with pytest.raises(ValueError, match="pre-threshold"):
-        sg.breast_mask(v - 5000.0, spacing_mm=sp)
+        sg.breast_mask(v - 5000.0, prethreshold=8000.0, spacing_mm=sp)
     with pytest.raises(ValueError, match="constant"):
         sg.breast_mask(np.full((10, 10, 3), 9858.0), spacing_mm=sp)
 
@@ -518,7 +523,7 @@ def test_bad_inputs():
         sg.segment_volume(CTVolume(v, (0.25, 0.25, 0.5)))
     with pytest.raises(ValueError, match="constant"):
         sg.segment_volume(CTVolume(v, (0.25, 0.25, 0.5), metadata={"slice_axis": 2}))
-    with pytest.raises(ValueError, match="pre-threshold"):
+    with pytest.raises(ValueError, match="no separate air and tissue peaks"):
         sg.segment_volume(
             CTVolume(np.linspace(0, 100, v.size).reshape(v.shape), (0.25, 0.25, 0.5)),
             slice_axis=2,

@@ -151,6 +151,8 @@ def test_segment_volume_records_one_timing_and_progress_per_step():
         "params",
         "input",
         "scale",
+        "levels",
+        "fallbacks",
         "denoise",
         "orientation",
         "breast_mask",

@@ -7,9 +7,11 @@ each a function on arrays with the seed's parameter as its default:
 ======================  ===================================  ===============================
 step                    function                             seed parameter
 ======================  ===================================  ===============================
+levels (ours)           :func:`estimate_levels`              (none: the seed's scale is fixed)
 noise reduction         :func:`denoise_pde`                  0 / 10 / 40 iterations
 breast mask             :func:`breast_mask`                  threshold 8000, opening disk 20,
-                                                             Otsu
+                                                             Otsu (ours: pre-threshold from
+                                                             the levels)
 scatter correction      :func:`adipose_cupping_fit`          radial minimum, 2nd-degree fit
                         (ours, default),                     per slice, averaged, subtracted
                         :func:`scatter_correction` (seed)
@@ -46,6 +48,8 @@ module         contents
 params         :class:`SegmentParams`, :data:`SEED_SPACING_MM`, the scale rule,
                :class:`SegmentationError`
 kernels        in-plane disks, distances and hole filling; the depth below the air
+levels         the CT's air, adipose, glandular and skin levels and noise from its histogram
+               (:func:`estimate_levels`, :class:`TissueLevels`), any affine intensity scale
 denoise        noise reduction (:func:`denoise_pde`, :func:`estimate_noise_sigma`)
 table2         the seed's Table 2, ROI noise against iterations (:func:`roi_noise_table`)
 masks          the breast mask (:func:`breast_mask`, :func:`otsu_threshold`)
@@ -81,6 +85,13 @@ scales by the slice spacing ratio; the number of diffusion iterations by
 ``1 / f²`` (the same diffusion length in mm).  At the seed's spacing (the
 :mod:`phantomgen.subject.ctsim` default) nothing changes.
 
+Intensity scale.  No step assumes one: the levels of the CT's histogram give the breast
+pre-threshold and the unit (one HU-equivalent) in which the steps' histogram bins and
+noise floors are counted, so HU, HU + 1000, HU + 10000, cm⁻¹ or a DICOM file's stored
+values segment alike.  A step whose fit fails falls back to a simpler rule and records it
+in ``segmentation.json`` (``fallbacks``); invalid CTs (constant, non-finite, not 3-D, no
+breast in air) stop with a :class:`SegmentationError`.
+
 Every step's choices where the seed is ambiguous, and where we depart from it,
 are stated in its docstring and collected in ``docs/segmentation.md``.
 
@@ -90,6 +101,7 @@ from phantomgen.subject.segment.classify import classify_slices, threshold_signa
 from phantomgen.subject.segment.denoise import denoise_pde, estimate_noise_sigma
 from phantomgen.subject.segment.evaluation import dice, evaluate, truth_on_grid
 from phantomgen.subject.segment.fgt import fgt_levels
+from phantomgen.subject.segment.levels import TissueLevels, estimate_levels
 from phantomgen.subject.segment.masks import breast_mask, otsu_threshold
 from phantomgen.subject.segment.morphology import bridge, fill_isolated, remove_small_islands
 from phantomgen.subject.segment.params import LADDER_ANGLES_DEG, SEED_SPACING_MM, SegmentParams
@@ -133,6 +145,7 @@ __all__ = [
     "SEED_SPACING_MM",
     "SegmentParams",
     "SegmentResult",
+    "TissueLevels",
     "adipose_cupping_fit",
     "breast_mask",
     "bridge",
@@ -141,6 +154,7 @@ __all__ = [
     "dice",
     "ellipsoidal_connection",
     "denoise_pde",
+    "estimate_levels",
     "estimate_noise_sigma",
     "evaluate",
     "fgt_levels",

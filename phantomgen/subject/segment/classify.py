@@ -39,6 +39,7 @@ def threshold_signal(
     adipose_sigma=None,
     fraction: float = 0.125,
     glandular_quantile: float = 0.995,
+    unit: float = 1.0,
 ) -> dict:
     """Per-slice threshold of the iterative histogram classifier (the seed's Figure 6).
 
@@ -83,6 +84,13 @@ def threshold_signal(
     min_voxels : int
         Slices with fewer region voxels, or under 2 % of the largest slice's, have no
         raw value (interpolated from their neighbours, left out of the fit).
+    tol : float
+        Convergence of the isodata iteration, in ``unit``.
+    unit : float
+        One HU-equivalent of the CT's scale (:attr:`TissueLevels.unit`; 1 on the
+        simulator's scale): the histogram bins of ``"adipose_mode"``, the isodata
+        tolerance and the floor of the noise sigma are in it, so the threshold moves
+        with any affine change of the intensity scale.
 
     Returns
     -------
@@ -103,8 +111,9 @@ def threshold_signal(
         raise SegmentationError(
             "no slice has enough breast voxels for the histogram classifier "
             f"(need {min_voxels}): the breast mask is empty or tiny; check that the CT shows "
-            "a breast in HU + 10000 and that --slice-axis names the scanner's slice axis"
+            "a breast and that --slice-axis names the scanner's slice axis"
         )
+    unit = float(unit)
     if rule == "isodata":
         lo, hi = _group_extremes(s, x, ns)
         c = np.where(valid, 0.5 * (lo + hi), 0.0)
@@ -121,7 +130,7 @@ def threshold_signal(
                 mr = np.where(nr > 0, sr / np.maximum(nr, 1), c)
             c_new = np.where(valid, 0.5 * (ml + mr), 0.0)
             change = float(np.max(np.abs(c_new - c)))
-            done = change < tol
+            done = change < tol * unit
             c = c_new
         raw = c
         # reported, never silent: an unconverged centre is still a usable threshold
@@ -129,12 +138,13 @@ def threshold_signal(
             "iterations": iterations,
             "converged": bool(done),
             "last_change": change,
-            "tolerance": float(tol),
+            "tolerance": float(tol * unit),
         }
     elif rule == "adipose_mode":
         lo, hi = np.percentile(x[:: max(1, x.size // 2_000_000)], [0.05, 99.95])
-        nbin = int(np.ceil(hi - lo)) + 1
-        bi = np.clip(np.floor(x - lo).astype(np.int64), 0, nbin - 1)
+        bw = max(unit, (hi - lo) / 20_000, np.finfo(float).tiny)  # bins of one unit
+        nbin = int(np.ceil((hi - lo) / bw)) + 1
+        bi = np.clip(np.floor((x - lo) / bw).astype(np.int64), 0, nbin - 1)
         hist = np.bincount(s * nbin + bi, minlength=ns * nbin).reshape(ns, nbin).astype(float)
         hist = ndimage.gaussian_filter1d(hist, 3.0, axis=1, mode="constant")
         # the lowest local maximum holding >= 10 % of the slice's highest: the adipose
@@ -142,12 +152,12 @@ def threshold_signal(
         peak = (hist >= np.roll(hist, 1, axis=1)) & (hist > np.roll(hist, -1, axis=1))
         peak &= hist >= 0.1 * hist.max(axis=1, keepdims=True)
         peak[:, 0] = peak[:, 0] | ~peak.any(axis=1)
-        mode = lo + np.argmax(peak, axis=1) + 0.5
+        mode = lo + (np.argmax(peak, axis=1) + 0.5) * bw
         # the breast-wide adipose peak caps each slice's: in a dense slice the adipose
         # voxels form no peak of their own (they sit on the FGT's lower flank)
         hg = ndimage.gaussian_filter1d(hist.sum(axis=0), 3.0, mode="constant")
         pg = (hg >= np.roll(hg, 1)) & (hg > np.roll(hg, -1)) & (hg >= 0.1 * hg.max())
-        mode_g = lo + (int(np.argmax(pg)) if pg.any() else int(np.argmax(hg))) + 0.5
+        mode_g = lo + ((int(np.argmax(pg)) if pg.any() else int(np.argmax(hg))) + 0.5) * bw
         below = x < mode_g
         sig_g = math.sqrt(float(np.mean((x[below] - mode_g) ** 2))) if below.any() else 0.0
         mode = np.minimum(mode, mode_g + sig_g)
@@ -161,11 +171,12 @@ def threshold_signal(
         if adipose_level is None:
             raise SegmentationError(
                 "threshold_signal(rule='adipose_fit') needs adipose_level (from "
-                "adipose_cupping_fit); pass it, or another rule (Python API only)"
+                "adipose_cupping_fit or estimate_levels); pass it, or another rule "
+                "(Python API only)"
             )
         a_lev = float(adipose_level)
         if adipose_sigma is None:
-            sig = _lower_sigma(x - a_lev, s, ns)
+            sig = _lower_sigma(x - a_lev, s, ns, floor=unit)
         else:
             sig = np.broadcast_to(np.asarray(adipose_sigma, dtype=np.float64), (ns,))
         g_lev = float(np.quantile(x[:: max(1, x.size // 4_000_000)], glandular_quantile))

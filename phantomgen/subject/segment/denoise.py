@@ -111,7 +111,11 @@ def denoise_pde(
     if noise_sigma is None:
         noise_sigma = estimate_noise_sigma(u, np.ones(u.shape, bool), slice_axis=slice_axis)
     sig = np.broadcast_to(np.asarray(noise_sigma, dtype=np.float64), (ns,))
-    kk = np.maximum(kappa * sig, 1e-6)
+    # a floor relative to the noise (or, noise-free, to the values' range): no absolute
+    # CT number, so the diffusion is the same on any affine intensity scale
+    top = float(np.max(kappa * sig)) if sig.size else 0.0
+    floor = 1e-6 * (top if top > 0 else max(float(np.ptp(u)), np.finfo(np.float64).tiny))
+    kk = np.maximum(kappa * sig, floor)
     shape = [1, 1, 1]
     shape[slice_axis] = ns
     inv_k2 = (1.0 / kk**2).astype(dtype).reshape(shape)

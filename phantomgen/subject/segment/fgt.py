@@ -59,9 +59,9 @@ def fgt_levels(
             raise SegmentationError(
                 "the CT shows no glandular contrast: splitting the FGT by level needs "
                 f"adipose and glandular levels with G > A (got A={adipose_level}, "
-                f"G={glandular_level}); check that the CT is a breast CT in HU + 10000 with "
-                "fat / gland contrast, or split by histogram instead "
-                "(SegmentParams(fgt_split='quantile') in the Python API)"
+                f"G={glandular_level}); split by histogram instead "
+                "(method='quantile'; segment_volume does so itself and records it under "
+                "'fallbacks')"
             )
         a, g = float(adipose_level), float(glandular_level)
         edges = a + (g - a) * np.array([0.5, 0.5, 0.875])

@@ -18,13 +18,14 @@ from phantomgen.subject.segment.kernels import (
     _last,
     _plane_axes,
 )
+from phantomgen.subject.segment.levels import estimate_levels
 from phantomgen.subject.segment.params import SEED_SPACING_MM, SegmentationError, scale_length
 
 
 def breast_mask(
     values: np.ndarray,
     *,
-    prethreshold: float = 8000.0,
+    prethreshold: float | None = None,
     opening_px: float = 20.0,
     spacing_mm=SEED_SPACING_MM,
     slice_axis: int = 2,
@@ -34,18 +35,20 @@ def breast_mask(
     Seed: values below 8000 are set to zero, the rest opened with a disk of
     radius 20 and thresholded with ``graythresh`` (Otsu).  Our order: values
     below ``prethreshold`` are background; Otsu's threshold of the remaining
-    values separates air from tissue (on the HU + 10000 scale of
-    :mod:`phantomgen.subject.ctsim` air is at 9000, so the pre-threshold removes only
-    values below air, e.g. a reconstruction's zero-filled corners); the binary
-    mask is filled per slice, opened per slice with the disk (radius
-    ``opening_px`` seed pixels, scaled), reduced to its largest 3D connected
-    component and filled again.  The opening removes slices thinner than the
-    disk (the nipple tip) and anything thin outside the breast.
+    values separates air from tissue; the binary mask is filled per slice, opened
+    per slice with the disk (radius ``opening_px`` seed pixels, scaled), reduced to
+    its largest 3D connected component and filled again.  The opening removes
+    slices thinner than the disk (the nipple tip) and anything thin outside the
+    breast.  The seed's 8000 lies below the air of its scale and removes only
+    values below air (a reconstruction's zero-filled corners); by default (None)
+    the pre-threshold does the same on the CT's own scale,
+    ``air − 0.5 (adipose − air)`` from :func:`~phantomgen.subject.segment.levels.estimate_levels`.
 
     Parameters
     ----------
     values : (n0, n1, n2) float
-    prethreshold : float
+    prethreshold : float, optional
+        An absolute CT number on the CT's scale; None: from the histogram's levels.
     opening_px : float
         Seed pixels; 0 skips the opening.
     spacing_mm : (3,) float
@@ -58,23 +61,21 @@ def breast_mask(
 
     Raises
     ------
-    ValueError
+    SegmentationError
         No value at or above ``prethreshold``, a constant volume, or no breast left.
     """
     v = np.asarray(values)
+    if prethreshold is None:
+        prethreshold = estimate_levels(v).prethreshold
     cand = v >= prethreshold
     n_c = int(cand.sum())
     if n_c == 0:
         lo, hi = float(v.min()), float(v.max())
-        looks = (
-            "plain HU (air near -1000): add 10000 to every voxel"
-            if lo < -500 and hi < 5000
-            else "another scale (phantomgen expects HU + 10000: air ~9000, fat ~9900, water 10000)"
-        )
         raise SegmentationError(
             f"no voxel is at or above the breast pre-threshold {prethreshold:g} (the CT's "
-            f"values span {lo:g}..{hi:g}, which looks like {looks}); pass a CT in HU + 10000, "
-            "as phantomgen ct writes it, or lower the pre-threshold "
+            f"values span {lo:g}..{hi:g}): the pre-threshold is a CT number on the CT's own "
+            "scale; leave it unset to take it from the histogram (air − 0.5 (adipose − air)) "
+            "or pass one between the CT's padding and its air "
             "(SegmentParams.breast_prethreshold in the Python API)"
         )
     sample = v[cand]
@@ -83,7 +84,8 @@ def breast_mask(
         raise SegmentationError(
             f"the CT volume is constant above the pre-threshold (all {float(sample[0]):g}); "
             "there is no air/tissue contrast to find a breast in: check that the file is a "
-            "breast CT in HU + 10000"
+            "breast CT and the pre-threshold lies below its air "
+            "(SegmentParams.breast_prethreshold in the Python API)"
         )
     t = otsu_threshold(sample)
     sp = tuple(float(s) for s in np.asarray(spacing_mm)[_plane_axes(slice_axis)])

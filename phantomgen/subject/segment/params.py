@@ -69,8 +69,11 @@ class SegmentParams:
         (measured, ``docs/segmentation.md``).
     denoise_kappa : float
         Edge threshold of the conductance in units of the local noise sigma (ours).
-    breast_prethreshold : float
-        Values below it are background before Otsu (seed: 8000).
+    breast_prethreshold : float or None
+        Values below it are background before Otsu (seed: 8000, below the air of its
+        scale).  None (ours, default): ``air − 0.5 (adipose − air)`` from the CT's
+        histogram (:func:`~phantomgen.subject.segment.levels.estimate_levels`), the
+        same role on any intensity scale; a number is a CT number on the CT's scale.
     breast_opening_px : float
         Radius of the disk opening the breast mask (seed: 20).
     scatter : bool
@@ -147,7 +150,7 @@ class SegmentParams:
 
     denoise_iterations: int = 10
     denoise_kappa: float = 2.0
-    breast_prethreshold: float = 8000.0
+    breast_prethreshold: float | None = None
     breast_opening_px: float = 20.0
     scatter: bool = True
     scatter_method: str = "adipose_fit"
@@ -209,6 +212,13 @@ class SegmentParams:
                 f"SegmentParams.fgt_segment_levels must be 4 labels in 3..5, got {lv}"
             )
         object.__setattr__(self, "fgt_segment_levels", lv)
+        if self.breast_prethreshold is not None:
+            if not math.isfinite(float(self.breast_prethreshold)):
+                raise SegmentationError(
+                    "SegmentParams.breast_prethreshold must be a finite CT number or None "
+                    f"(from the histogram), got {self.breast_prethreshold}"
+                )
+            object.__setattr__(self, "breast_prethreshold", float(self.breast_prethreshold))
         for name in ("breast_opening_px", "skin_std_radius_px", "ladder_max_px"):
             if not getattr(self, name) >= 0:
                 raise SegmentationError(

@@ -140,8 +140,9 @@ def segment_volume(
     Parameters
     ----------
     ct : CTVolume
-        CT numbers (HU + 10000 scale expected for the default thresholds).
-        Not modified.
+        Any affine intensity scale (HU, HU + 1000, HU + 10000, attenuation in cm⁻¹, stored
+        DICOM values): the levels are estimated from its histogram
+        (:func:`~phantomgen.subject.segment.levels.estimate_levels`).  Not modified.
     params : SegmentParams, optional
     truth : LabelVolume, optional
         Known labels (a synthetic subject); resampled to the CT grid by nearest
@@ -179,6 +180,12 @@ def segment_volume(
             "phantomgen ct volumes)"
         )
     slice_axis = int(slice_axis)
+    shape = np.shape(ct.values)
+    if len(shape) != 3:
+        raise SegmentationError(
+            f"the CT volume has shape {shape}, not three axes: segmentation needs the whole "
+            "reconstructed volume (a stack of slices), not one slice or a projection"
+        )
     v0, sp, org = _orient(ct, slice_axis)
     context = Context(p, sp, org, slice_axis, truth)
     head = {

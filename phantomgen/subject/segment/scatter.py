@@ -151,6 +151,8 @@ def group_quantile(keys: np.ndarray, x: np.ndarray, q: float):
     """
     keys = np.asarray(keys, dtype=np.int64)
     x = np.asarray(x, dtype=np.float64)
+    if keys.size == 0:  # no samples: no groups
+        return np.zeros(0, np.int64), np.zeros(0), np.zeros(0, np.int64)
     if q <= 0:
         uniq, inv, counts = np.unique(keys, return_inverse=True, return_counts=True)
         mins = np.full(uniq.size, np.inf)
@@ -205,22 +207,26 @@ def _subtract_profile(v: np.ndarray, b: np.ndarray, r: np.ndarray, coef) -> np.n
     return out
 
 
-def _lowest_peak(x: np.ndarray, smooth: float = 3.0, frac: float = 0.1) -> float:
-    """The lowest local maximum of the 1-unit histogram of ``x`` (smoothed by a Gaussian of
-    ``smooth`` units) that holds at least ``frac`` of the highest; the adipose peak."""
+def _lowest_peak(x: np.ndarray, smooth: float = 3.0, frac: float = 0.1, unit: float = 1.0) -> float:
+    """The lowest local maximum of the histogram of ``x`` in bins of ``unit`` (smoothed by a
+    Gaussian of ``smooth`` bins) that holds at least ``frac`` of the highest; the adipose
+    peak.  ``unit`` is one HU-equivalent of the CT's scale (:class:`TissueLevels`); at most
+    200 000 bins (coarser beyond)."""
     x = np.asarray(x, dtype=np.float64)
     lo, hi = np.percentile(x, [0.05, 99.95])
-    nb = int(np.ceil(hi - lo)) + 1
-    h = np.bincount(np.clip(np.floor(x - lo).astype(np.int64), 0, nb - 1), minlength=nb)
+    w = max(float(unit), (hi - lo) / 200_000, np.finfo(float).tiny)
+    nb = int(np.ceil((hi - lo) / w)) + 1
+    h = np.bincount(np.clip(np.floor((x - lo) / w).astype(np.int64), 0, nb - 1), minlength=nb)
     h = ndimage.gaussian_filter1d(h.astype(np.float64), smooth, mode="constant")
     pk = (h >= np.roll(h, 1)) & (h > np.roll(h, -1)) & (h >= frac * h.max())
-    return float(lo + (int(np.argmax(pk)) if pk.any() else int(np.argmax(h))) + 0.5)
+    return float(lo + ((int(np.argmax(pk)) if pk.any() else int(np.argmax(h))) + 0.5) * w)
 
 
 def _lower_sigma(dev: np.ndarray, s: np.ndarray, ns: int, floor: float = 1.0) -> np.ndarray:
     """Per-slice spread below the adipose level, ``sqrt(mean(dev² | dev < 0))`` (slice ``s``).
 
-    Slices without such voxels take the nearest slice's value; at least ``floor``.
+    Slices without such voxels take the nearest slice's value; at least ``floor`` (one
+    HU-equivalent of the CT's scale, the caller's ``unit``).
     """
     left = dev < 0
     nl = np.bincount(s[left], minlength=ns)
@@ -249,6 +255,7 @@ def adipose_cupping_fit(
     init_quantile: float = 0.02,
     stride: int = 2,
     min_ring: int = 100,
+    unit: float = 1.0,
 ) -> tuple[np.ndarray, dict]:
     """Cupping profile and adipose level fitted to the voxels classified adipose (ours).
 
@@ -274,6 +281,19 @@ def adipose_cupping_fit(
        ring, weighted by their count (rings under ``min_ring`` voxels dropped);
        repeat 1–3 ``rounds`` times.
 
+    Histogram bins and the noise floor are in ``unit``, one HU-equivalent of the CT's
+    scale (:attr:`TissueLevels.unit`; 1 on the simulator's scale), so the fit gives the
+    same result on any affine intensity scale.
+
+    When a part of the fit cannot be made it falls back, and says so in
+    ``info["fallbacks"]`` (``failed``, ``used``): fewer rings than the degree needs --
+    the degree is lowered to what the rings support; a refit round with too few rings
+    of at least ``min_ring`` adipose voxels -- the previous round's profile is kept;
+    100 or fewer voxels classified adipose -- the level is the mode of all residuals.
+    With fewer than ``10 (degree + 1)`` samples deep enough there is no profile and no
+    level (``coeffs_mm`` and ``adipose_level`` None, ``info["failed"]`` says why; the
+    caller decides).
+
     The adipose level is the mode of the corrected adipose-classified voxels and
     ``σ_s`` (recomputed about it on the corrected volume) is the residual noise after
     denoising, from which :func:`threshold_signal` (``rule="adipose_fit"``) sets the
@@ -289,8 +309,10 @@ def adipose_cupping_fit(
         ``coeffs_mm`` (highest power first, constant included), ``adipose_level``,
         ``adipose_sigma`` (per slice), ``rounds`` (per round: coefficients, mode,
         adipose voxel count), ``radius_mm`` / ``profile`` (ring medians of the last
-        round), ``centre_mm``.
+        round), ``centre_mm``, ``fallbacks`` (list of ``{"failed", "used"}``).
     """
+    unit = float(unit)
+    fallbacks: list[dict] = []
     sp_all = np.asarray(spacing_mm, dtype=np.float64)
     sp = tuple(sp_all[_plane_axes(slice_axis)])
     v = _last(values, slice_axis)
@@ -310,7 +332,15 @@ def adipose_cupping_fit(
     s = _slice_index(ok_s.shape)[ok_s]
     info: dict = {"centre_mm": [[float(a), float(c)] for a, c in zip(cu, cv, strict=True)]}
     if x.size < 10 * (degree + 1):
-        info.update(coeffs_mm=None, adipose_level=None, adipose_sigma=None, rounds=[])
+        info.update(
+            coeffs_mm=None,
+            adipose_level=None,
+            adipose_sigma=None,
+            rounds=[],
+            fallbacks=fallbacks,
+            failed=f"{x.size} breast voxels sampled deeper than {margin_px * seed_pix:g} mm "
+            f"(need {10 * (degree + 1)} for degree {degree})",
+        )
         return np.moveaxis(v.astype(np.float32), 2, slice_axis).copy(), info
     key = (rr / bin_mm).astype(np.int64)
 
@@ -320,7 +350,7 @@ def adipose_cupping_fit(
         c = np.polyfit(rc, stat_, degree, w=np.sqrt(w))
         for _ in range(3 if robust else 0):  # lower envelope: drop rings far above the fit
             res = stat_ - np.polyval(c, rc)
-            mad = 1.4826 * np.median(np.abs(res)) + 1e-9
+            mad = 1.4826 * np.median(np.abs(res)) + 1e-9 * unit
             keep = res <= 2.0 * mad
             if keep.sum() <= degree + 1:
                 break
@@ -328,31 +358,58 @@ def adipose_cupping_fit(
         return c
 
     uq, q0, n_q = group_quantile(key, x, init_quantile)
+    if uq.size <= degree:
+        fallbacks.append(
+            {
+                "failed": f"{uq.size} rings of {bin_mm:g} mm hold the samples, too few for "
+                f"a degree-{degree} profile",
+                "used": f"a degree-{uq.size - 1} profile",
+            }
+        )
+        degree = uq.size - 1
     coef = fit(uq, q0, n_q, robust=True)
     hist = [{"coeffs_mm": [float(c) for c in coef], "mode": None, "adipose_voxels": None}]
-    med = uq_m = None
+    med = uq_m = uq_m_prev = med_prev = None
     for _ in range(int(rounds)):  # classify adipose, refit the profile to it
         e = x - np.polyval(coef, rr)
-        m = _lowest_peak(e)
-        sig = _lower_sigma(e - m, s, ns)
+        m = _lowest_peak(e, unit=unit)
+        sig = _lower_sigma(e - m, s, ns, floor=unit)
         sel = (e - m < k_select * sig[s]) & (e - m > -4.0 * sig[s])
         uq_m, med, n_m = group_quantile(key[sel], x[sel], 0.5)
         good = n_m >= min_ring
         if good.sum() <= degree + 1:
+            fallbacks.append(
+                {
+                    "failed": f"round {len(hist)}: {int(good.sum())} rings with at least "
+                    f"{min_ring} adipose voxels (need {degree + 2})",
+                    "used": "the previous round's profile",
+                }
+            )
+            uq_m, med = uq_m_prev, med_prev
             break
         coef = fit(uq_m[good], med[good], n_m[good], robust=False)
         uq_m, med = uq_m[good], med[good]
+        uq_m_prev, med_prev = uq_m, med
         hist.append(
             {"coeffs_mm": [float(c) for c in coef], "mode": m, "adipose_voxels": int(sel.sum())}
         )
     # the adipose level and noise on the corrected values
     xc = x - (np.polyval(coef, rr) - coef[-1])
     e = xc - coef[-1]
-    m = _lowest_peak(e)
-    sig = _lower_sigma(e - m, s, ns)
+    m = _lowest_peak(e, unit=unit)
+    sig = _lower_sigma(e - m, s, ns, floor=unit)
     sel = (e - m < k_select * sig[s]) & (e - m > -4.0 * sig[s])
-    level = coef[-1] + _lowest_peak(e[sel]) if sel.sum() > 100 else coef[-1] + m
-    sig = _lower_sigma(xc - level, s, ns)
+    if sel.sum() > 100:
+        level = coef[-1] + _lowest_peak(e[sel], unit=unit)
+    else:
+        level = coef[-1] + m
+        fallbacks.append(
+            {
+                "failed": f"{int(sel.sum())} voxels classified adipose (need 101)",
+                "used": "the lowest peak of all corrected values",
+            }
+        )
+    sig = _lower_sigma(xc - level, s, ns, floor=unit)
     out = _subtract_profile(v, b, r, coef)
     info.update(
         coeffs_mm=[float(c) for c in coef],
@@ -361,5 +418,6 @@ def adipose_cupping_fit(
         rounds=hist,
         radius_mm=[] if uq_m is None else [float((k + 0.5) * bin_mm) for k in uq_m],
         profile=[] if med is None else [float(a) for a in med],
+        fallbacks=fallbacks,
     )
     return np.moveaxis(out, 2, slice_axis), info

@@ -37,6 +37,7 @@ from phantomgen.subject.segment.denoise import denoise_pde, estimate_noise_sigma
 from phantomgen.subject.segment.evaluation import evaluate, truth_on_grid
 from phantomgen.subject.segment.fgt import fgt_levels
 from phantomgen.subject.segment.kernels import _depth_3d
+from phantomgen.subject.segment.levels import TissueLevels, estimate_levels
 from phantomgen.subject.segment.masks import breast_mask
 from phantomgen.subject.segment.mesh import mesh_labels
 from phantomgen.subject.segment.morphology import bridge, remove_small_islands
@@ -104,6 +105,14 @@ class State:
     ----------
     ct : float array
         The CT numbers (a view of the input, slice axis last).
+    levels : TissueLevels or None
+        The CT's air, adipose, glandular and skin levels and noise, from its histogram
+        (:func:`~phantomgen.subject.segment.levels.estimate_levels`); the steps read
+        their intensity scale (``levels.unit``) from it.
+    prethreshold : float or None
+        The breast pre-threshold applied (the parameter, or from ``levels``).
+    fallbacks : tuple of dict
+        Each simpler rule a step fell back to (``step``, ``failed``, ``used``), in order.
     denoised : float32 array or None
         After the noise reduction, until the scatter correction.
     breast : bool array or None
@@ -134,6 +143,9 @@ class State:
     """
 
     ct: np.ndarray
+    levels: TissueLevels | None = None
+    prethreshold: float | None = None
+    fallbacks: tuple = ()
     denoised: np.ndarray | None = None
     breast: np.ndarray | None = None
     flip: bool = False
@@ -207,6 +219,16 @@ def _changed(before: np.ndarray, after: np.ndarray) -> dict:
     }
 
 
+def _fallbacks(s: State, step: str, items) -> tuple[dict, dict]:
+    """The state and record entries for the fallbacks ``items`` (``failed``, ``used``)
+    that ``step`` took: the run's list so far plus these, under ``fallbacks``."""
+    new = tuple({"step": step, **item} for item in items)
+    if not new:
+        return {}, {}
+    allf = s.fallbacks + new
+    return {"fallbacks": allf}, {"fallbacks": [dict(f) for f in allf]}
+
+
 def _confined(s: State, name: str, grown: np.ndarray, info: dict, kept: str) -> StepOutput:
     """An FGT step's output: ``grown`` kept inside the breast and out of the skin.
 
@@ -222,20 +244,26 @@ def _confined(s: State, name: str, grown: np.ndarray, info: dict, kept: str) -> 
 
 
 def reduce_noise(c: Context, s: State) -> StepOutput:
-    """Noise reduction: partial diffusion, iterations scaled to the same length in mm."""
+    """The CT's levels (histogram), then noise reduction: partial diffusion, iterations
+    scaled to the same length in mm.
+
+    The levels are estimated first, on the raw CT (invalid volumes -- constant,
+    non-finite, no air and tissue peaks -- stop here with a named error); the breast
+    pre-threshold is the parameter or, by default, the levels' ``air − 0.5 (adipose −
+    air)``.  Of the levels' own fallback flags, the one the run uses is recorded under
+    ``fallbacks``: no adipose mode (the unit and pre-threshold then rest on the tissue
+    median).
+    """
     p = c.params
     n_iter = int(round(p.denoise_iterations / c.plane_factor**2))
     if p.denoise_iterations > 0 and n_iter == 0:
         n_iter = 1  # asked for diffusion: at least one iteration on coarse data
     v0 = s.ct
-    if float(np.ptp(v0)) == 0:
-        raise SegmentationError(
-            f"the CT volume is constant (all {float(v0.flat[0]):g}); nothing to segment: "
-            "check that the file is a breast CT"
-        )
+    levels = estimate_levels(v0)
+    pre = levels.prethreshold if p.breast_prethreshold is None else p.breast_prethreshold
     # the noise is measured inside the unopened mask: tissue only, not the air
     rough, _ = breast_mask(
-        v0, prethreshold=p.breast_prethreshold, opening_px=0, spacing_mm=c.spacing_mm, slice_axis=2
+        v0, prethreshold=pre, opening_px=0, spacing_mm=c.spacing_mm, slice_axis=2
     )
     sigma = estimate_noise_sigma(v0, rough, slice_axis=2)
     v = denoise_pde(
@@ -243,7 +271,23 @@ def reduce_noise(c: Context, s: State) -> StepOutput:
     )
     rec = {"iterations": n_iter, "noise_sigma_first_last": [float(sigma[0]), float(sigma[-1])]}
     kept = {"ct": v0, "denoised": v}  # as given: before the chest-wall-first flip
-    return StepOutput(state={"denoised": v}, record={"denoise": rec}, kept=kept)
+    items = []
+    if "adipose_fallback" in levels.fallbacks:
+        items.append(
+            {
+                "failed": "the tissue histogram has no adipose mode",
+                "used": "the median of the tissue values as the adipose level of the "
+                "intensity unit and the pre-threshold",
+            }
+        )
+    fb_state, _ = _fallbacks(s, "levels", items)
+    state = {"denoised": v, "levels": levels, "prethreshold": float(pre), **fb_state}
+    record = {
+        "levels": {**levels.to_dict(), "prethreshold_applied": float(pre)},
+        "fallbacks": [dict(f) for f in state.get("fallbacks", ())],
+        "denoise": rec,
+    }
+    return StepOutput(state=state, record=record, kept=kept)
 
 
 def find_breast(c: Context, s: State) -> StepOutput:
@@ -251,7 +295,7 @@ def find_breast(c: Context, s: State) -> StepOutput:
     p = c.params
     breast, otsu = breast_mask(
         s.denoised,
-        prethreshold=p.breast_prethreshold,
+        prethreshold=s.prethreshold,
         opening_px=p.breast_opening_px,  # seed pixels, scaled inside
         spacing_mm=c.spacing_mm,
         slice_axis=2,
@@ -274,9 +318,27 @@ def find_breast(c: Context, s: State) -> StepOutput:
 
 
 def correct_scatter(c: Context, s: State) -> StepOutput:
-    """Scatter (cupping) correction; the adipose level and noise for the classifier."""
+    """Scatter (cupping) correction; the adipose level and noise for the classifier.
+
+    The classifier (``threshold_rule="adipose_fit"``) and the level split
+    (``fgt_split="level"``) need an adipose level; without a fitted one (another
+    method, or no correction) it is the degree-0 fit's: the adipose level of the values
+    as they are.
+
+    Fallbacks (recorded under ``fallbacks``): when the adipose fit (the default
+    method) yields no adipose level -- too few voxels deep enough -- the profile is
+    fitted again with degree 0 (no cupping correction); when that has no samples
+    either, degree 0 on all breast voxels (the margin dropped, the skin band
+    included); when even that yields none, the adipose level is the histogram's
+    (:attr:`TissueLevels.adipose`) and the noise is measured below it per slice.  The
+    fit's own fallbacks (lowered degree, a kept round, too few adipose voxels) are
+    recorded as well; so is a seed correction without any fitted slice (nothing
+    subtracted).
+    """
     p, sp = c.params, c.spacing_mm
     v, breast, depth = s.denoised, s.breast, s.depth_mm
+    unit = s.levels.unit if s.levels is not None else 1.0
+    items: list[dict] = []
     if p.scatter and p.scatter_method == "adipose_fit":
         vc, sc_info = adipose_cupping_fit(
             v,
@@ -286,7 +348,12 @@ def correct_scatter(c: Context, s: State) -> StepOutput:
             depth_mm=depth,
             margin_px=p.scatter_margin_px,
             rounds=p.scatter_rounds,
+            unit=unit,
         )
+        items += [
+            {"failed": f"adipose_cupping_fit: {f['failed']}", "used": f["used"]}
+            for f in sc_info.get("fallbacks", ())
+        ]
     elif p.scatter:
         vc, sc_info = scatter_correction(
             v,
@@ -297,9 +364,17 @@ def correct_scatter(c: Context, s: State) -> StepOutput:
             quantile=p.scatter_quantile,
             depth_mm=depth,
         )
+        if sc_info.get("coeffs_mm") is None:
+            items.append(
+                {
+                    "failed": "scatter_correction: no slice has enough rings for its fit",
+                    "used": "no correction",
+                }
+            )
     else:
         vc, sc_info = v, {"coeffs_mm": None}
-    if p.threshold_rule == "adipose_fit" and sc_info.get("adipose_level") is None:
+    needs_level = p.threshold_rule == "adipose_fit" or p.fgt_split == "level"
+    if needs_level and sc_info.get("adipose_level") is None:
         # no fitted profile: the adipose level and noise of the values as they are
         _, lv_info = adipose_cupping_fit(
             vc,
@@ -310,7 +385,39 @@ def correct_scatter(c: Context, s: State) -> StepOutput:
             margin_px=p.scatter_margin_px,
             degree=0,
             rounds=p.scatter_rounds,
+            unit=unit,
         )
+        main_failed = p.scatter and p.scatter_method == "adipose_fit"
+        why = [f"adipose_cupping_fit: {sc_info.get('failed')}"] if main_failed else []
+        if lv_info.get("adipose_level") is None:
+            why.append(f"the degree-0 adipose fit: {lv_info.get('failed')}")
+            _, lv_info = adipose_cupping_fit(
+                vc, breast, spacing_mm=sp, slice_axis=2, depth_mm=depth, margin_px=0.0,
+                degree=0, rounds=p.scatter_rounds, unit=unit,
+            )  # fmt: skip
+            used = (
+                "a degree-0 profile (no cupping correction) fitted to all breast voxels, "
+                "the skin band included"
+            )
+            if lv_info.get("adipose_level") is None:
+                why.append(f"on all breast voxels: {lv_info.get('failed')}")
+                used = (
+                    "the histogram's adipose level (levels.adipose), noise measured below "
+                    "it per slice; no cupping correction"
+                )
+                lv_info = {
+                    "adipose_level": s.levels.adipose if s.levels is not None else None,
+                    "adipose_sigma": None,
+                }
+            items.append({"failed": "; ".join(why), "used": used})
+        elif main_failed:
+            items.append(
+                {
+                    "failed": why[0],
+                    "used": "a degree-0 profile (no cupping correction): the adipose level "
+                    "of the values as they are",
+                }
+            )
         sc_info = {**sc_info, **{k: lv_info[k] for k in ("adipose_level", "adipose_sigma")}}
     rec = {
         "method": p.scatter_method if p.scatter else None,
@@ -320,11 +427,12 @@ def correct_scatter(c: Context, s: State) -> StepOutput:
         "adipose_level": sc_info.get("adipose_level"),
         "rounds": sc_info.get("rounds"),
     }
+    fb_state, fb_rec = _fallbacks(s, "scatter_correction", items)
     # the denoised volume is not read again (``vc`` may be it)
-    state = {"corrected": vc, "scatter_info": sc_info, "denoised": None}
+    state = {"corrected": vc, "scatter_info": sc_info, "denoised": None, **fb_state}
     return StepOutput(
         state=state,
-        record={"scatter_correction": rec},
+        record={"scatter_correction": rec, **fb_rec},
         kept={"corrected": vc, "scatter_info": sc_info},
     )
 
@@ -362,6 +470,7 @@ def classify_histogram(c: Context, s: State) -> StepOutput:
         adipose_sigma=sc_info.get("adipose_sigma"),
         fraction=p.threshold_fraction,
         glandular_quantile=p.glandular_quantile,
+        unit=s.levels.unit if s.levels is not None else 1.0,
     )
     x_mm = org[2] + sp[2] * np.arange(vc.shape[2])
     # positions of the input's slices: the signal is in chest-wall-first order
@@ -466,18 +575,40 @@ def classify_levels(c: Context, s: State) -> StepOutput:
     labels = np.zeros(s.corrected.shape, dtype=np.uint8)
     labels[s.breast] = 2
     labels[s.skin] = 1
+    method, a_lev, g_lev, items = p.fgt_split, None, None, []
+    if method == "level":
+        a_lev, g_lev = sig.get("adipose_level"), sig.get("glandular_level")
+        if a_lev is None:  # a rule other than adipose_fit: the scatter step's level
+            a_lev = (s.scatter_info or {}).get("adipose_level")
+        if g_lev is None and a_lev is not None:
+            region = s.corrected[s.breast & ~s.skin_mask]
+            if region.size:
+                g_lev = float(
+                    np.quantile(region[:: max(1, region.size // 4_000_000)], p.glandular_quantile)
+                )
+        if a_lev is None or g_lev is None or not g_lev > a_lev:
+            items.append(
+                {
+                    "failed": f"the level split needs G > A (A = {a_lev}, G = {g_lev}): "
+                    "no glandular contrast",
+                    "used": "the seed's quartile split (fgt_split='quantile')",
+                }
+            )
+            method = "quantile"
     lv, edges = fgt_levels(
         s.corrected[s.fgt],
-        method=p.fgt_split,
+        method=method,
         segment_levels=p.fgt_segment_levels,
-        adipose_level=sig.get("adipose_level"),
-        glandular_level=sig.get("glandular_level"),
+        adipose_level=a_lev,
+        glandular_level=g_lev,
     )
     labels[s.fgt] = lv
     counts = np.bincount(labels.reshape(-1), minlength=6)
     vox = float(np.prod(sp))
+    fb_state, fb_rec = _fallbacks(s, "adipose_fgt_levels", items)
     rec = {
-        "fgt_levels": {"method": p.fgt_split, "edges": edges},
+        **fb_rec,
+        "fgt_levels": {"method": method, "edges": edges},
         "result": {
             "label_counts": {str(k): int(cnt) for k, cnt in enumerate(counts)},
             "breast_volume_ml": float(counts[1:].sum() * vox / 1e3),
@@ -493,6 +624,7 @@ def classify_levels(c: Context, s: State) -> StepOutput:
         "skin_mask": None,
         "skin": None,
         "fgt": None,
+        **fb_state,
     }
     return StepOutput(state=state, record=rec)
 
