@@ -41,6 +41,27 @@ def _progress_bar():
     return report
 
 
+def _steps_bar(title: str):
+    """One bar for a pipeline of steps: ``report(step, done, total)`` advances it and names
+    the running step (the segmentation's 13 steps are one line, not 13 bars)."""
+    from tqdm import tqdm
+
+    state: dict = {}
+
+    def report(step: str, done: int, total: int) -> None:
+        bar = state.get("bar")
+        if bar is None:
+            bar = state["bar"] = tqdm(total=total, desc=title, unit="step", leave=True)
+        bar.set_postfix_str(step, refresh=False)
+        bar.n = done
+        bar.refresh()
+        if done >= total:
+            bar.close()
+            state.pop("bar")
+
+    return report
+
+
 def cmd_synth(args) -> int:
     from phantomgen.core.folder import write_phantom
     from phantomgen.subject.synth import SubjectParams, synthesize_phantom
@@ -445,15 +466,64 @@ def cmd_ct(args) -> int:
     return 0
 
 
+def _segment_params(path: str) -> dict:
+    """The ``SegmentParams`` fields of a TOML file (top level or a ``[segment]`` table), with
+    each unknown key and each wrong type named with its key."""
+    import dataclasses
+    import tomllib
+
+    from phantomgen.subject.segment import SegmentParams
+
+    try:
+        with open(path, "rb") as fh:
+            doc = tomllib.load(fh)
+    except OSError as exc:
+        raise UsageError(f"--params {path}: cannot read it ({exc.strerror})") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise UsageError(f"--params {path}: not valid TOML ({exc})") from None
+    table = doc.get("segment", doc) if set(doc) <= {"segment"} else doc
+    if not isinstance(table, dict):
+        raise UsageError(f"--params {path}: [segment] must be a table")
+    fields = {f.name: f for f in dataclasses.fields(SegmentParams)}
+    unknown = sorted(set(table) - set(fields))
+    if unknown:
+        raise UsageError(
+            f"--params {path}: unknown key(s) {unknown}; the keys are the SegmentParams fields: "
+            f"{sorted(fields)}"
+        )
+    defaults = SegmentParams()
+    out = {}
+    for key, value in table.items():
+        default = getattr(defaults, key)
+        if isinstance(default, bool) or isinstance(value, bool):
+            ok = isinstance(default, bool) and isinstance(value, bool)
+        elif isinstance(default, tuple):
+            ok, value = isinstance(value, list), tuple(value) if isinstance(value, list) else value
+        elif isinstance(default, int):
+            ok = isinstance(value, int)
+        elif isinstance(default, float) or default is None:  # None: a number overrides it
+            ok = isinstance(value, int | float)
+        else:
+            ok = isinstance(value, type(default))
+        if not ok:
+            raise UsageError(
+                f"--params {path}: {key} = {value!r} has the wrong type; expected one like "
+                f"the default {default!r}"
+            )
+        out[key] = value
+    return out
+
+
 def cmd_segment(args) -> int:
     from phantomgen.subject.segment import segment_file
 
+    params = _segment_params(args.params) if args.params else {}
+    if args.threshold_rule is not None:
+        params["threshold_rule"] = args.threshold_rule
+    if args.slice_axis is not None:
+        params["slice_axis"] = args.slice_axis
     record = segment_file(
-        args.ct,
-        args.out,
-        truth=args.truth,
-        progress=_progress_bar(),
-        **({"slice_axis": args.slice_axis} if args.slice_axis is not None else {}),
+        args.ct, args.out, truth=args.truth, progress=_steps_bar("segment"), **params
     )
     scores = record.get("evaluation")
     summary = ""
@@ -673,6 +743,18 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--out", required=True, help="output subject folder")
     g.add_argument("--truth", default=None, help="subject folder with true labels (scores)")
     g.add_argument("--slice-axis", type=int, default=None, help="array axis of the coronal slices")
+    g.add_argument(
+        "--params",
+        default=None,
+        metavar="FILE.toml",
+        help="segmentation parameters: any SegmentParams field (docs/segmentation.md)",
+    )
+    g.add_argument(
+        "--threshold-rule",
+        choices=["adipose_fit", "isodata", "adipose_mode"],
+        default=None,
+        help="per-slice FGT threshold rule (overrides --params)",
+    )
     g.set_defaults(func=cmd_segment)
 
     v = sub.add_parser("validate", help="check a phantom folder")
