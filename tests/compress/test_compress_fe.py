@@ -151,15 +151,21 @@ def test_force_control_reaches_the_force(breast, cc_half):
     target = 0.6 * f_half
     r = compress_fe(breast, FEOptions(force_n=target, target_tets=12000)).record
     assert r["plate_force_N"] == pytest.approx(target, rel=0.011)
-    # the half-thickness solve's force-thickness curve is monotone: the separation lies
-    # between its two steps around the target force, near their linear interpolation
-    # (measured 54.72 mm against 54.99: the curve is convex)
+    # the half-thickness solve's force-thickness curve is monotone and convex (the tissue
+    # stiffens): the separation lies between its two steps around the target force, below
+    # their chord (a convex curve lies under it) and above the next segment's chord
+    # extended (a convex curve lies over a chord outside its interval)
     curve = res.record["force_thickness_curve"]
     f, th = np.asarray(curve["paddle_force_N"]), np.asarray(curve["thickness_mm"])
     k = int(np.searchsorted(f, target))
-    assert 0.5 * h < r["plate_separation_mm"] < h
-    assert th[k] < r["plate_separation_mm"] < th[k - 1]
-    assert r["plate_separation_mm"] == pytest.approx(np.interp(target, f, th), abs=0.5)
+    sep = r["plate_separation_mm"]
+    assert 0.5 * h < sep < h
+    assert th[k] < sep < th[k - 1]
+    chord = np.interp(target, f, th)
+    below = th[k] + (target - f[k]) * (th[k + 1] - th[k]) / (f[k + 1] - f[k])
+    # the force is reached to 1.1 %: that much force, in mm along the chord's slope
+    slack = 0.011 * target * abs((th[k - 1] - th[k]) / (f[k - 1] - f[k]))
+    assert below - slack <= sep <= chord + slack
     assert r["inverted_elements"] == 0
 
 
