@@ -488,7 +488,8 @@ def test_end_to_end_small_subject(small_subject, tmp_path):
     # on this coarse grid, all of it counted at the split's fixed mix)
     assert abs(ev["glandular_fraction"]["difference_pp"]) < 2.0
     sc = res.record["scatter_correction"]
-    assert sc["method"] == "adipose_fit" and abs(sc["adipose_level"] - 9858) < 6  # 9861.7
+    # the default since the family of test CTs: the smooth adipose field (measured 9861.1)
+    assert sc["method"] == "adipose_field" and abs(sc["adipose_level"] - 9858) < 6
     assert steps[0] == ("denoise", 0, 13) and steps[-1] == ("done", 13, 13)
     assert set(res.record["timings"]) >= {"denoise_s", "volumetric_s", "total_s"}
     assert len(res.record["threshold_signal"]["applied"]) == ct.shape[2]

@@ -181,7 +181,10 @@ def test_segmentation_is_invariant_to_the_intensity_scale(subject):
     _, ct = subject
     base = _segment(ct)
     lab0 = base.labels.labels
-    assert base.record["fallbacks"] == []
+    # the 1 mm CT's interior histogram has no glandular mode: G falls back to the quantile,
+    # on every scale alike
+    steps0 = [f["step"] for f in base.record["fallbacks"]]
+    assert steps0 == ["histogram_classification"]
     assert base.record["levels"]["air"] == pytest.approx(AIR, abs=2.0)  # measured 8999.7
     for name, (a, b) in SCALES.items():
         w = (ct.values.astype(np.float64) * a + b).astype(np.float32)
@@ -203,7 +206,7 @@ def test_segmentation_is_invariant_to_the_intensity_scale(subject):
         assert (sc - b) / a == pytest.approx(
             base.record["scatter_correction"]["adipose_level"], abs=0.1
         )
-        assert res.record["fallbacks"] == []
+        assert [f["step"] for f in res.record["fallbacks"]] == steps0
 
 
 def test_levels_and_fallbacks_are_recorded_in_segmentation_json(subject, tmp_path):
@@ -221,7 +224,9 @@ def test_levels_and_fallbacks_are_recorded_in_segmentation_json(subject, tmp_pat
     assert lv["unit"] == pytest.approx((lv["adipose"] - lv["air"]) / AIR_ADIPOSE_HU)
     assert lv["prethreshold_applied"] == lv["prethreshold"]
     assert "glandular_fallback" in lv["fallbacks"]  # recorded, not used
-    assert doc["fallbacks"] == []
+    # the one fallback of this CT: no glandular mode, G is the quantile
+    assert [f["step"] for f in doc["fallbacks"]] == ["histogram_classification"]
+    assert doc["fallbacks"][0]["used"].startswith("0.995 quantile")
     assert doc["params"]["breast_prethreshold"] is None
     # a pre-threshold given as a number is applied as is
     res = _segment(ct, breast_prethreshold=8000.0)
@@ -241,9 +246,8 @@ def thin_ct(subject):
 
 def test_no_adipose_level_from_the_fit_falls_back_and_finishes(thin_ct):
     # the former crash: "threshold_signal(rule='adipose_fit') needs adipose_level"
-    res = _segment(thin_ct)
-    (fb,) = res.record["fallbacks"]
-    assert fb["step"] == "scatter_correction"
+    res = _segment(thin_ct, scatter_method="adipose_fit")  # the radial fit's path
+    (fb,) = [f for f in res.record["fallbacks"] if f["step"] == "scatter_correction"]
     assert fb["failed"].startswith("adipose_cupping_fit: 0 breast voxels sampled deeper than 2 mm")
     assert "all breast voxels" in fb["used"]
     counts = np.bincount(res.labels.labels.ravel(), minlength=6)
@@ -287,9 +291,8 @@ def test_a_refit_without_enough_adipose_rings_keeps_the_previous_profile(subject
         seed=4,
         params=CTSimParams(spacing_mm=(1.0, 1.0, 1.0)),
     )
-    res = _segment(ct)
-    (fb,) = res.record["fallbacks"]
-    assert fb["step"] == "scatter_correction"
+    res = _segment(ct, scatter_method="adipose_fit")  # the radial fit's rings
+    (fb,) = [f for f in res.record["fallbacks"] if f["step"] == "scatter_correction"]
     assert "round 1: 0 rings with at least 100 adipose voxels" in fb["failed"]
     assert fb["used"] == "the previous round's profile"
     assert len(res.record["scatter_correction"]["rounds"]) == 1

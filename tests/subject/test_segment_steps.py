@@ -158,6 +158,7 @@ def test_segment_volume_records_one_timing_and_progress_per_step():
         "breast_mask",
         "scatter_correction",
         "threshold_signal",
+        "skin",
         "ellipsoidal_connection",
         "region_growing",
         "volumetric",

@@ -40,6 +40,7 @@ def threshold_signal(
     fraction: float = 0.125,
     glandular_quantile: float = 0.995,
     unit: float = 1.0,
+    glandular_level: float | None = None,
 ) -> dict:
     """Per-slice threshold of the iterative histogram classifier (the seed's Figure 6).
 
@@ -79,6 +80,9 @@ def threshold_signal(
         ``adipose_level`` in each slice.
     fraction, glandular_quantile : float
         For ``"adipose_fit"``.
+    glandular_level : float, optional
+        ``G`` for ``"adipose_fit"`` (e.g. :func:`glandular_level`); default the
+        ``glandular_quantile`` quantile of the region's values.
     moving_average, degree, keep_first : int
         Slice counts already scaled to the data.
     min_voxels : int
@@ -179,7 +183,10 @@ def threshold_signal(
             sig = _lower_sigma(x - a_lev, s, ns, floor=unit)
         else:
             sig = np.broadcast_to(np.asarray(adipose_sigma, dtype=np.float64), (ns,))
-        g_lev = float(np.quantile(x[:: max(1, x.size // 4_000_000)], glandular_quantile))
+        if glandular_level is None:
+            g_lev = float(np.quantile(x[:: max(1, x.size // 4_000_000)], glandular_quantile))
+        else:
+            g_lev = float(glandular_level)
         raw = a_lev + np.maximum(k_sigma * sig, fraction * max(g_lev - a_lev, 0.0))
     else:
         raise SegmentationError(f"rule must be one of {_RULES}, got {rule!r}")
@@ -223,3 +230,102 @@ def classify_slices(values, region, threshold, *, slice_axis: int = 2) -> np.nda
     m = _last(region, slice_axis)
     t = np.asarray(threshold, dtype=np.float32)[None, None, :]
     return np.moveaxis(m & (v > t), 2, slice_axis)
+
+
+def glandular_level(
+    values: np.ndarray,
+    *,
+    adipose_level: float,
+    sigma: float,
+    quantile: float = 0.995,
+    lower_fraction: float = 0.4,
+    min_share: float = 0.1,
+    max_samples: int = 4_000_000,
+) -> tuple[float, dict]:
+    """The glandular (100 % FGT) level ``G``: the glandular mode of the interior histogram (ours).
+
+    ``values`` are the corrected values of the breast's interior (the caller leaves out
+    the skin mask and the band near the air where the skin lies).  The ``quantile``
+    quantile ``Q`` of them (the earlier rule, 0.995) is an upper bound of ``G``: the
+    brightest interior voxels are gland plus noise, or skin left in (denser than gland).
+    Skin is about as far above gland as gland is above adipose (ICRU-44 1.09 / 1.02 /
+    0.95 g/cm³; the HU levels of the CT family alike), so ``G ≥ A + ½ (Q − A)`` even when
+    skin sets ``Q``; a margin for the noise gives the search range
+    ``[A + max(3σ, lower_fraction (Q − A)), Q]``, ``lower_fraction`` = 0.4 (below it
+    lie the FGT-25 % partial-volume voxels, whose mode is no glandular level).  In that
+    range the histogram (bins of σ/4, smoothed by σ/2) is searched for modes -- a bin
+    that is the maximum within ± σ and at least 1.2 times the histogram 2σ to either
+    side -- and ``G`` is the highest-valued mode holding at
+    least ``min_share`` of the tallest one there (the fully glandular class is the
+    brightest tissue of the interior; FGT-75 % voxels may form a mode below it), refined
+    by a parabola.  Noise and a few skin voxels move a quantile; they do not make a mode.
+
+    With no mode in the range (too little fully glandular tissue to form a peak; a very
+    fatty breast) ``G = Q`` and ``method["fallback"]`` says so.
+
+    Parameters
+    ----------
+    values : (n,) float
+    adipose_level : float
+        ``A`` (:func:`adipose_cupping_fit` / :func:`adipose_field_fit`).
+    sigma : float
+        Residual noise σ after denoising (the median of the per-slice adipose σ).
+
+    Returns
+    -------
+    G : float
+    method : dict
+        ``method`` ("glandular mode of the interior histogram" or the fallback's
+        name), ``quantile_level`` ``Q``, ``search_from``, ``fallback`` (str or None).
+    """
+    x = np.asarray(values, dtype=np.float64).ravel()
+    x = x[:: max(1, x.size // max_samples)]
+    a = float(adipose_level)
+    if x.size == 0:
+        return float("nan"), {
+            "method": "no interior voxels",
+            "quantile_level": None,
+            "search_from": None,
+            "fallback": "no interior voxels: no glandular level",
+        }
+    q = float(np.quantile(x, quantile))
+    sig = max(float(sigma), 1e-12 * max(1.0, abs(a)))
+    lo = a + max(3.0 * sig, lower_fraction * max(q - a, 0.0))
+    info = {"quantile_level": q, "search_from": float(lo)}
+    t = x[(x >= lo - 2 * sig) & (x <= q + 2 * sig)]
+    fallback = None
+    g = None
+    if q > lo and t.size >= 100:
+        bw = max(sig / 4.0, (q - lo + 4 * sig) / 4000.0)
+        base = lo - 2 * sig
+        nb = int(np.ceil((q + 2 * sig - base) / bw)) + 1
+        h = np.bincount(np.clip(((t - base) / bw).astype(np.int64), 0, nb - 1), minlength=nb)
+        hs = ndimage.gaussian_filter1d(h.astype(np.float64), 2.0, mode="constant")
+        mx = ndimage.maximum_filter1d(hs, size=9, mode="constant", cval=0.0)  # ± σ
+        centres = base + (np.arange(nb) + 0.5) * bw
+        inside = (centres >= lo) & (centres <= q)
+        pk = (hs >= mx) & (hs > 0) & inside
+        # a peak, not the range's falling edge nor a wiggle of a flat partial-volume ramp:
+        # at least 1.2 times the histogram 2σ to either side (a normal peak alone: 7.4 times)
+        pk &= (1.2 * np.roll(hs, 8) <= hs) & (1.2 * np.roll(hs, -8) <= hs)
+        idx = np.flatnonzero(pk)
+        if idx.size:
+            idx = idx[hs[idx] >= min_share * hs[idx].max()]
+            i = int(idx[-1])
+            off = 0.0
+            if 0 < i < nb - 1:
+                den = hs[i - 1] - 2 * hs[i] + hs[i + 1]
+                if den < 0:
+                    off = 0.5 * (hs[i - 1] - hs[i + 1]) / den
+            g = base + (i + off + 0.5) * bw
+    if g is None:
+        g = q
+        fallback = (
+            f"no glandular mode in the interior histogram between {lo:.6g} and {q:.6g}: "
+            f"the {quantile:g} quantile"
+        )
+        info["method"] = f"{quantile:g} quantile of the interior (fallback)"
+    else:
+        info["method"] = "glandular mode of the interior histogram"
+    info["fallback"] = fallback
+    return float(g), info

@@ -78,10 +78,15 @@ class SegmentParams:
         Radius of the disk opening the breast mask (seed: 20).
     scatter : bool
         Apply a scatter (cupping) correction.
-    scatter_method : {"adipose_fit", "seed"}
-        ``"adipose_fit"`` (ours, default): :func:`adipose_cupping_fit`, the radial
-        profile fitted to the voxels classified adipose in ``scatter_rounds`` rounds;
-        ``"seed"``: :func:`scatter_correction`, the seed's ring statistic per slice.
+    scatter_method : {"adipose_field", "adipose_fit", "seed"}
+        ``"adipose_field"`` (ours, default): :func:`adipose_field_fit`, a smooth
+        additive field (a polynomial in the in-plane coordinates varying slowly along
+        the slices) fitted robustly to the voxels classified adipose -- any radial
+        centre (the scanner's axis or the breast's), any smooth profile;
+        ``"adipose_fit"`` (ours, the earlier default): :func:`adipose_cupping_fit`, one
+        radial profile about each slice's breast centroid fitted to the voxels
+        classified adipose in ``scatter_rounds`` rounds; ``"seed"``:
+        :func:`scatter_correction`, the seed's ring statistic per slice.
     scatter_rounds : int
         Classify / refit rounds of :func:`adipose_cupping_fit` (ours: 3).
     scatter_margin_px : float
@@ -146,6 +151,37 @@ class SegmentParams:
     subdivision_iterations : int
         Loop subdivision of each surface after meshing (kept only where the
         surfaces stay valid and nested); 0 by default.
+    scatter_plane_degree, scatter_slice_degree : int
+        ``scatter_method="adipose_field"``: total degree of the field's polynomial in
+        the two in-plane coordinates (4) and degree of its variation along the slices
+        (1: the cupping changes slowly from the chest wall to the nipple; 2 lets the
+        field swing inside a dense gland where no adipose constrains it, measured) (see
+        :func:`adipose_field_fit`).
+    scatter_field_rounds : int
+        Classify / refit rounds of :func:`adipose_field_fit` (4).
+    glandular_method : {"mode", "quantile"}
+        How ``G`` is found: ``"mode"`` (ours, default) the glandular mode of the
+        corrected interior histogram (:func:`glandular_level`; out of the skin mask
+        and deeper than its band), the ``glandular_quantile`` quantile when there is
+        none (recorded under ``fallbacks``); ``"quantile"``: that quantile of the
+        breast less the skin mask (the earlier rule).
+    skin_method : {"profile", "texture"}
+        How the skin is labelled (ours: ``"profile"``, default): the breast voxels
+        shallower than the skin/tissue boundary of the CT's own depth profile (the
+        median value against the depth below the air, fitted with a blurred
+        air/skin/tissue slab, :func:`~phantomgen.subject.segment.skin.skin_from_profile`);
+        when that fit fails it falls back to ``"texture"`` (recorded), the seed's rule:
+        the classifier's non-adipose voxels inside the local-std skin mask, plus the
+        ``skin_rim_px`` rim.
+    skin_profile_bin_mm : float
+        Depth bins of the profile (0.1 mm).
+    skin_profile_max_mm : float
+        Deepest voxels read for the profile (5 mm: a skin of up to about 3.5 mm and the
+        tissue below it); the depth map is exact down to it.
+    skin_profile_min_contrast : float
+        Skin-over-tissue contrast the profile must show, in units of the CT's
+        air-to-adipose difference (0.03, about 25 HU; skin is 100-200 HU above
+        adipose).
     """
 
     denoise_iterations: int = 10
@@ -153,7 +189,7 @@ class SegmentParams:
     breast_prethreshold: float | None = None
     breast_opening_px: float = 20.0
     scatter: bool = True
-    scatter_method: str = "adipose_fit"
+    scatter_method: str = "adipose_field"
     scatter_rounds: int = 3
     scatter_margin_px: float = 8.0
     scatter_quantile: float = 0.02
@@ -186,16 +222,35 @@ class SegmentParams:
     surfaces: bool = True
     surface_voxel_mm: float = 0.5
     subdivision_iterations: int = 0
+    scatter_plane_degree: int = 4
+    scatter_slice_degree: int = 1
+    scatter_field_rounds: int = 4
+    glandular_method: str = "mode"
+    skin_method: str = "profile"
+    skin_profile_bin_mm: float = 0.1
+    skin_profile_max_mm: float = 5.0
+    skin_profile_min_contrast: float = 0.03
 
     def __post_init__(self):
         if self.threshold_rule not in _RULES:
             raise SegmentationError(
                 f"SegmentParams.threshold_rule must be one of {_RULES}, got {self.threshold_rule!r}"
             )
-        if self.scatter_method not in ("adipose_fit", "seed"):
+        if self.scatter_method not in ("adipose_field", "adipose_fit", "seed"):
             raise SegmentationError(
-                "SegmentParams.scatter_method must be 'adipose_fit' or 'seed', got "
+                "SegmentParams.scatter_method must be 'adipose_field', 'adipose_fit' or "
+                "'seed', got "
                 f"{self.scatter_method!r}"
+            )
+        if self.skin_method not in ("profile", "texture"):
+            raise SegmentationError(
+                "SegmentParams.skin_method must be 'profile' or 'texture', got "
+                f"{self.skin_method!r}"
+            )
+        if not (self.skin_profile_bin_mm > 0 and self.skin_profile_max_mm > 1.0):
+            raise SegmentationError(
+                "SegmentParams.skin_profile_bin_mm must be > 0 and skin_profile_max_mm > 1 mm, "
+                f"got {self.skin_profile_bin_mm}, {self.skin_profile_max_mm}"
             )
         if self.fgt_split not in ("quantile", "value", "level"):
             raise SegmentationError(

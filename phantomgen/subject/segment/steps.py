@@ -32,7 +32,11 @@ from typing import Any
 import numpy as np
 
 from phantomgen.core.phantom import LabelVolume, SurfacePhantom, glandular_fraction
-from phantomgen.subject.segment.classify import classify_slices, threshold_signal
+from phantomgen.subject.segment.classify import (
+    classify_slices,
+    glandular_level,
+    threshold_signal,
+)
 from phantomgen.subject.segment.denoise import denoise_pde, estimate_noise_sigma
 from phantomgen.subject.segment.evaluation import evaluate, truth_on_grid
 from phantomgen.subject.segment.fgt import fgt_levels
@@ -51,8 +55,18 @@ from phantomgen.subject.segment.params import (
     scale_length,
 )
 from phantomgen.subject.segment.regions import ellipsoidal_connection, ladder_fill, volumetric_pass
-from phantomgen.subject.segment.scatter import adipose_cupping_fit, scatter_correction
-from phantomgen.subject.segment.skin import define_skin, skin_mask
+from phantomgen.subject.segment.scatter import (
+    adipose_cupping_fit,
+    adipose_field_fit,
+    scatter_correction,
+)
+from phantomgen.subject.segment.skin import (
+    define_skin,
+    depth_array_border_inside,
+    fov_padding,
+    skin_from_profile,
+    skin_mask,
+)
 
 # --------------------------------------------------------------------------- records
 
@@ -205,10 +219,12 @@ class Step:
 
 def _depth_limit_mm(p: SegmentParams) -> float:
     """The largest depth below the surface that any step compares with (mm): the skin
-    band of :func:`skin_mask`, the scatter fits' margin, the partial-volume rim."""
+    band of :func:`skin_mask`, the scatter fits' margin, the partial-volume rim, and the
+    skin profile's depth (``skin_method="profile"``)."""
     seed_pix = math.sqrt(SEED_SPACING_MM[0] * SEED_SPACING_MM[1])
     px = max(p.skin_std_radius_px + p.skin_dilation_px, p.scatter_margin_px, p.skin_rim_px)
-    return float(px * seed_pix)
+    prof = p.skin_profile_max_mm if p.skin_method == "profile" else 0.0
+    return float(max(px * seed_pix, prof))
 
 
 def _changed(before: np.ndarray, after: np.ndarray) -> dict:
@@ -339,7 +355,24 @@ def correct_scatter(c: Context, s: State) -> StepOutput:
     v, breast, depth = s.denoised, s.breast, s.depth_mm
     unit = s.levels.unit if s.levels is not None else 1.0
     items: list[dict] = []
-    if p.scatter and p.scatter_method == "adipose_fit":
+    if p.scatter and p.scatter_method == "adipose_field":
+        vc, sc_info = adipose_field_fit(
+            v,
+            breast,
+            spacing_mm=sp,
+            slice_axis=2,
+            depth_mm=depth,
+            margin_px=p.scatter_margin_px,
+            plane_degree=p.scatter_plane_degree,
+            slice_degree=p.scatter_slice_degree,
+            rounds=p.scatter_field_rounds,
+            unit=unit,
+        )
+        items += [
+            {"failed": f"adipose_field_fit: {f['failed']}", "used": f["used"]}
+            for f in sc_info.get("fallbacks", ())
+        ]
+    elif p.scatter and p.scatter_method == "adipose_fit":
         vc, sc_info = adipose_cupping_fit(
             v,
             breast,
@@ -387,8 +420,11 @@ def correct_scatter(c: Context, s: State) -> StepOutput:
             rounds=p.scatter_rounds,
             unit=unit,
         )
-        main_failed = p.scatter and p.scatter_method == "adipose_fit"
-        why = [f"adipose_cupping_fit: {sc_info.get('failed')}"] if main_failed else []
+        main_failed = p.scatter and p.scatter_method in ("adipose_fit", "adipose_field")
+        fit_name = {"adipose_field": "adipose_field_fit"}.get(
+            p.scatter_method, "adipose_cupping_fit"
+        )
+        why = [f"{fit_name}: {sc_info.get('failed')}"] if main_failed else []
         if lv_info.get("adipose_level") is None:
             why.append(f"the degree-0 adipose fit: {lv_info.get('failed')}")
             _, lv_info = adipose_cupping_fit(
@@ -426,6 +462,7 @@ def correct_scatter(c: Context, s: State) -> StepOutput:
         "profile": sc_info.get("profile"),
         "adipose_level": sc_info.get("adipose_level"),
         "rounds": sc_info.get("rounds"),
+        "field": sc_info.get("field"),
     }
     fb_state, fb_rec = _fallbacks(s, "scatter_correction", items)
     # the denoised volume is not read again (``vc`` may be it)
@@ -457,6 +494,30 @@ def classify_histogram(c: Context, s: State) -> StepOutput:
     """Iterative histogram classification: a threshold per slice, the voxels above it."""
     p, sp, org = c.params, c.spacing_mm, c.origin_mm
     vc, sc_info = s.corrected, s.scatter_info
+    g_lev, g_info, items = None, None, []
+    a_lev = sc_info.get("adipose_level")
+    needs_g = p.threshold_rule == "adipose_fit" or p.fgt_split == "level"
+    if p.glandular_method not in ("mode", "quantile"):
+        raise SegmentationError(
+            f"SegmentParams.glandular_method must be 'mode' or 'quantile', got "
+            f"{p.glandular_method!r}"
+        )
+    if needs_g and p.glandular_method == "mode" and a_lev is not None:
+        # the interior: out of the skin mask and deeper than its band (the skin lies there)
+        region = s.breast & ~s.skin_mask
+        deep = region & (s.depth_mm >= _depth_limit_mm(p))
+        vals = vc[deep] if np.count_nonzero(deep) >= 1000 else vc[region]
+        a_sig = sc_info.get("adipose_sigma")
+        noise = float(np.median(a_sig)) if a_sig is not None else float("nan")
+        if not noise > 0:
+            dev = vals[vals < a_lev] - a_lev
+            noise = float(np.sqrt(np.mean(dev**2))) if dev.size else 1.0
+        g_lev, g_info = glandular_level(
+            vals, adipose_level=a_lev, sigma=noise, quantile=p.glandular_quantile
+        )
+        if g_info["fallback"] is not None and g_info["quantile_level"] > a_lev:
+            # (with Q <= A there is no contrast at all: the level split says so)
+            items.append({"failed": g_info["fallback"], "used": g_info["method"]})
     sig = threshold_signal(
         vc,
         s.breast & ~s.skin_mask,
@@ -471,26 +532,89 @@ def classify_histogram(c: Context, s: State) -> StepOutput:
         fraction=p.threshold_fraction,
         glandular_quantile=p.glandular_quantile,
         unit=s.levels.unit if s.levels is not None else 1.0,
+        glandular_level=g_lev,
     )
+    if g_lev is not None:
+        sig["glandular_level"] = g_lev
+        sig["glandular_method"] = g_info
     x_mm = org[2] + sp[2] * np.arange(vc.shape[2])
     # positions of the input's slices: the signal is in chest-wall-first order
     sig["slice_position_mm"] = [float(a) for a in (x_mm[::-1] if s.flip else x_mm)]
     dense = classify_slices(vc, s.breast, np.asarray(sig["applied"]), slice_axis=2)
+    fb_state, fb_rec = _fallbacks(s, "histogram_classification", items)
     return StepOutput(
-        state={"signal": sig, "dense": dense},
-        record={"threshold_signal": sig},
+        state={"signal": sig, "dense": dense, **fb_state},
+        record={"threshold_signal": sig, **fb_rec},
         kept={"dense": dense},
     )
 
 
 def remove_skin(c: Context, s: State) -> StepOutput:
-    """Skin definition: non-adipose voxels in the skin mask (and the rim) are skin."""
-    skin, fgt = define_skin(
-        s.dense, s.skin_mask, s.breast, s.depth_mm, rim_mm=c.params.skin_rim_px * c.seed_pixel_mm
-    )
+    """Skin definition: the skin from the CT's depth profile, or the seed's texture rule.
+
+    ``skin_method="profile"`` (default): the breast voxels shallower than the
+    skin/tissue boundary fitted to the median value against the depth below the air
+    (:func:`~phantomgen.subject.segment.skin.skin_from_profile`) of the CT as read --
+    neither denoised nor cupping-corrected: the medians over thousands of voxels per
+    bin average the noise, and the denoising and the cupping fit near the air would
+    reshape the very edge being measured -- on the scale of the CT's air and adipose
+    levels (:attr:`State.levels`).  A breast cut by the in-plane array border or by a
+    padded circular field of view gets no skin on the cut (neither is air:
+    :func:`~phantomgen.subject.segment.skin.depth_array_border_inside`).
+    ``"texture"``, and the fallback when the profile fit fails (recorded under
+    ``fallbacks``): the seed's rule, non-adipose voxels in the skin mask and the
+    ``skin_rim_px`` rim (:func:`define_skin`).  Either way FGT is the classifier's
+    non-adipose voxels outside the skin and outside the skin mask (the seed's: the
+    bright band at the air is no gland).  Recorded under ``skin``: the method
+    requested and used, the estimate (thickness, boundary and surface depth, edge
+    sigma, levels, the profile), ``array_border_cut`` and the skin voxels.
+    """
+    p = c.params
+    rec: dict = {"requested": p.skin_method, "method": "texture", "estimate": None}
+    items: list[dict] = []
+    skin = None
+    if p.skin_method == "profile":
+        lv = s.levels
+        a_lev = lv.adipose if lv is not None else None
+        # a breast cut by the array's edge or a padded field of view: no skin on the cut
+        cut = depth_array_border_inside(
+            s.breast, c.spacing_mm, max_mm=p.skin_profile_max_mm,
+            not_air=fov_padding(s.ct, c.spacing_mm),
+        )  # fmt: skip
+        rec["array_border_cut"] = cut is not None
+        depth = s.depth_mm if cut is None else cut
+        if lv is None or a_lev is None:
+            info = {"failed": "no air / adipose level for the profile's scale"}
+        else:
+            skin, info = skin_from_profile(
+                s.ct, s.breast, depth, air=lv.air, adipose=float(a_lev),
+                bin_mm=p.skin_profile_bin_mm, max_mm=p.skin_profile_max_mm,
+                min_contrast=p.skin_profile_min_contrast,
+            )  # fmt: skip
+        rec["estimate"] = info
+        if skin is None:
+            items.append(
+                {
+                    "failed": f"skin_from_profile: {info.get('failed')}",
+                    "used": "the seed's texture rule (non-adipose voxels in the local-std "
+                    "skin mask, plus the rim)",
+                }
+            )
+        else:
+            rec["method"] = "profile"
+    if skin is None:
+        skin, fgt = define_skin(
+            s.dense, s.skin_mask, s.breast, s.depth_mm, rim_mm=p.skin_rim_px * c.seed_pixel_mm
+        )
+    else:
+        fgt = s.dense & ~skin & ~s.skin_mask
+    rec["voxels"] = int(np.count_nonzero(skin))
     inside = s.breast & ~skin  # FGT stays in the breast, out of the skin
     state = {"skin": skin, "fgt": fgt, "inside": inside, "dense": None}
-    return StepOutput(state=state, kept={"fgt_initial": fgt})
+    fb_state, fb_rec = _fallbacks(s, "skin_definition", items)
+    return StepOutput(
+        state={**state, **fb_state}, record={"skin": rec, **fb_rec}, kept={"fgt_initial": fgt}
+    )
 
 
 def clean_islands(c: Context, s: State) -> StepOutput:
