@@ -12,16 +12,20 @@ noise reduction         :func:`denoise_pde`                  0 / 10 / 40 iterati
 breast mask             :func:`breast_mask`                  threshold 8000, opening disk 20,
                                                              Otsu (ours: pre-threshold from
                                                              the levels)
-scatter correction      :func:`adipose_cupping_fit`          radial minimum, 2nd-degree fit
+scatter correction      :func:`adipose_field_fit`            radial minimum, 2nd-degree fit
                         (ours, default),                     per slice, averaged, subtracted
+                        :func:`adipose_cupping_fit`
+                        (ours, radial),
                         :func:`scatter_correction` (seed)
 skin mask               :func:`skin_mask`                    local std, ball 6, normalised,
                                                              0.1, dilation disk 6
 histogram classifier    :func:`threshold_signal`,            centre iteration, 7-point moving
                         :func:`classify_slices`              average, 2nd-degree fit, first 60
                                                              (ours, default: adipose level
-                                                             plus noise / glandular margin)
-skin definition         :func:`define_skin`                  non-adipose inside the skin mask
+                                                             plus noise / glandular margin,
+                                                             :func:`glandular_level`)
+skin definition         :func:`skin_from_profile`            non-adipose inside the skin mask
+                        (ours, default), :func:`define_skin`
 islands and bridging    :func:`remove_small_islands`,        5 pixels; ``bwmorph`` bridge
                         :func:`bridge`
 ellipsoidal connection  :func:`ellipsoidal_connection`       eccentricity 0.85, area 50,
@@ -97,7 +101,7 @@ are stated in its docstring and collected in ``docs/segmentation.md``.
 
 """
 
-from phantomgen.subject.segment.classify import classify_slices, threshold_signal
+from phantomgen.subject.segment.classify import classify_slices, glandular_level, threshold_signal
 from phantomgen.subject.segment.denoise import denoise_pde, estimate_noise_sigma
 from phantomgen.subject.segment.evaluation import dice, evaluate, truth_on_grid
 from phantomgen.subject.segment.fgt import fgt_levels
@@ -107,8 +111,12 @@ from phantomgen.subject.segment.morphology import bridge, fill_isolated, remove_
 from phantomgen.subject.segment.params import LADDER_ANGLES_DEG, SEED_SPACING_MM, SegmentParams
 from phantomgen.subject.segment.pipeline import SegmentResult, segment_file, segment_volume
 from phantomgen.subject.segment.regions import ellipsoidal_connection, ladder_fill, volumetric_pass
-from phantomgen.subject.segment.scatter import adipose_cupping_fit, scatter_correction
-from phantomgen.subject.segment.skin import define_skin, local_std, skin_mask
+from phantomgen.subject.segment.scatter import (
+    adipose_cupping_fit,
+    adipose_field_fit,
+    scatter_correction,
+)
+from phantomgen.subject.segment.skin import define_skin, local_std, skin_from_profile, skin_mask
 from phantomgen.subject.segment.table2 import roi_noise_table, roi_positions, roi_std
 
 # isort: split
@@ -147,6 +155,7 @@ __all__ = [
     "SegmentResult",
     "TissueLevels",
     "adipose_cupping_fit",
+    "adipose_field_fit",
     "breast_mask",
     "bridge",
     "classify_slices",
@@ -159,6 +168,7 @@ __all__ = [
     "evaluate",
     "fgt_levels",
     "fill_isolated",
+    "glandular_level",
     "ladder_fill",
     "local_std",
     "otsu_threshold",
@@ -169,6 +179,7 @@ __all__ = [
     "scatter_correction",
     "segment_file",
     "segment_volume",
+    "skin_from_profile",
     "skin_mask",
     "threshold_signal",
     "truth_on_grid",
