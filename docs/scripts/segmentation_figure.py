@@ -60,7 +60,7 @@ fig, ax = plt.subplots(2, 4, figsize=(16, 8.6))
 panels = [
     ("CT (simulated: cupping, blur, noise)", sl(st["ct"]), win),
     ("1. denoised (partial diffusion)", sl(st["denoised"]), win),
-    ("3. scatter-corrected (adipose fit)", sl(st["corrected"]), win),
+    ("3. scatter-corrected", sl(st["corrected"]), win),
     (None, None, None),
     ("5. classified (> threshold)", sl(st["dense"]), dict(cmap="gray", extent=ext)),
     ("final labels", sl(lab), dict(cmap=cls_cmap, vmin=-0.5, vmax=5.5, extent=ext)),
@@ -84,20 +84,31 @@ sk = np.ma.masked_where(~sl(st["skin_mask"]), np.ones(sl(st["skin_mask"]).shape)
 a.imshow(sk, cmap=ListedColormap(["m"]), alpha=0.5, extent=ext, interpolation="nearest")
 a.set_title("2./4. breast (cyan), skin mask (magenta)", fontsize=10)
 a.set_xlabel("y (mm)")
-# radial profile: found vs simulated cupping, ring medians of adipose-classified voxels
+# the cupping: what the correction subtracted in this slice against the simulated profile,
+# both over the radius from the slice centre the simulator used (any scatter_method)
 a = ax[1, 3]
 sc = rec["scatter_correction"]
 md = ct.metadata
 ca, cb = md["params"]["cupping_coeffs"]
 s_ = md["params"]["cupping_x_edge"] / max(r for r in md["slice_radius_mm"] if r)
-rg = np.asarray(sc["radius_mm"])
-c = np.asarray(sc["coeffs_mm"])
-a.plot(rg, np.asarray(sc["profile"]) - c[-1], ".", ms=3, color="0.5", label="ring medians, adipose")
-a.plot(rg, np.polyval(c, rg) - c[-1], "b-", label="fitted profile P(r) - P(0)")
+zc, yc = md["slice_centre_zy_mm"][k]
+zz = ct.origin_mm[0] + ct.spacing_mm[0] * np.arange(ct.shape[0])
+yy = ct.origin_mm[1] + ct.spacing_mm[1] * np.arange(ct.shape[1])
+rr = np.hypot(zz[:, None] - zc, yy[None, :] - yc)
+inside = np.asarray(st["breast"][:, :, k])
+field = np.asarray(st["denoised"][:, :, k], float) - np.asarray(st["corrected"][:, :, k], float)
+pick = np.flatnonzero(inside.ravel())[:: max(1, int(inside.sum()) // 4000)]
+a.plot(
+    rr.ravel()[pick],
+    field.ravel()[pick],
+    ".",
+    ms=2,
+    color="0.5",
+    label=f"subtracted field ({sc['method']})",
+)
+rg = np.linspace(0.0, float(rr[inside].max()), 200)
 a.plot(rg, ca * (s_ * rg) ** 2 + cb * s_ * rg, "r--", label="simulated cupping")
-r0 = sc["rounds"][0]["coeffs_mm"]
-a.plot(rg, np.polyval(r0, rg) - r0[-1], "g:", label="round 0 (2 % ring quantile)")
-a.set(xlabel="radius from slice centre (mm)", ylabel="CT number", title="3. cupping profile")
+a.set(xlabel="radius from slice centre (mm)", ylabel="CT number", title="3. cupping")
 a.legend(fontsize=8)
 fig.suptitle(
     f"{name} ({vol:g} mL, {100 * gf:g} % glandular): coronal slice {k} "
