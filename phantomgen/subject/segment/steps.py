@@ -355,36 +355,32 @@ def correct_scatter(c: Context, s: State) -> StepOutput:
     v, breast, depth = s.denoised, s.breast, s.depth_mm
     unit = s.levels.unit if s.levels is not None else 1.0
     items: list[dict] = []
-    if p.scatter and p.scatter_method == "adipose_field":
-        vc, sc_info = adipose_field_fit(
+    # the two adipose fits: the function and its own parameters (the rest is shared)
+    fits = {
+        "adipose_field": (
+            adipose_field_fit,
+            {
+                "plane_degree": p.scatter_plane_degree,
+                "slice_degree": p.scatter_slice_degree,
+                "rounds": p.scatter_field_rounds,
+            },
+        ),
+        "adipose_fit": (adipose_cupping_fit, {"rounds": p.scatter_rounds}),
+    }
+    if p.scatter and p.scatter_method in fits:
+        fit, own = fits[p.scatter_method]
+        vc, sc_info = fit(
             v,
             breast,
             spacing_mm=sp,
             slice_axis=2,
             depth_mm=depth,
             margin_px=p.scatter_margin_px,
-            plane_degree=p.scatter_plane_degree,
-            slice_degree=p.scatter_slice_degree,
-            rounds=p.scatter_field_rounds,
             unit=unit,
+            **own,
         )
         items += [
-            {"failed": f"adipose_field_fit: {f['failed']}", "used": f["used"]}
-            for f in sc_info.get("fallbacks", ())
-        ]
-    elif p.scatter and p.scatter_method == "adipose_fit":
-        vc, sc_info = adipose_cupping_fit(
-            v,
-            breast,
-            spacing_mm=sp,
-            slice_axis=2,
-            depth_mm=depth,
-            margin_px=p.scatter_margin_px,
-            rounds=p.scatter_rounds,
-            unit=unit,
-        )
-        items += [
-            {"failed": f"adipose_cupping_fit: {f['failed']}", "used": f["used"]}
+            {"failed": f"{fit.__name__}: {f['failed']}", "used": f["used"]}
             for f in sc_info.get("fallbacks", ())
         ]
     elif p.scatter:
@@ -420,10 +416,8 @@ def correct_scatter(c: Context, s: State) -> StepOutput:
             rounds=p.scatter_rounds,
             unit=unit,
         )
-        main_failed = p.scatter and p.scatter_method in ("adipose_fit", "adipose_field")
-        fit_name = {"adipose_field": "adipose_field_fit"}.get(
-            p.scatter_method, "adipose_cupping_fit"
-        )
+        main_failed = p.scatter and p.scatter_method in fits
+        fit_name = fits[p.scatter_method][0].__name__ if main_failed else ""
         why = [f"{fit_name}: {sc_info.get('failed')}"] if main_failed else []
         if lv_info.get("adipose_level") is None:
             why.append(f"the degree-0 adipose fit: {lv_info.get('failed')}")
