@@ -30,10 +30,12 @@ MINI's (``range_ratio``: (p99 − p01) over MINI's).  Forces: the paddle force o
 MINI, and their relative difference.
 
 Contact pressure (``contact``, per plate): for both codes the nodal contact forces
+(fem: ``Result.contact_forces``, the reactions with the recovered pressure, what
+``compress_fe`` reports; ``fem_equilibrium``: the raw reactions, fem before that)
 divided by tributary areas, ``phantomgen.compress.fe.nodal_contact_pressures`` (deformed
 boundary triangles, a third of each projected area per node, a node in contact gets the
 area of all its boundary triangles), summarised by ``contact_pressure_summary``
-(area-weighted quintiles, 99th-percentile robust peak, max).  fem: ``Result.reactions``
+(area-weighted quintiles, 99th-percentile robust peak, max).  fem: the forces above
 and ``Result.contact_nodes``.  MINI: the penalty forces of felupe's ``ContactRigidPlane``
 at the converged state, −ε_n g n on every vertex with g < 0 (ε_n: the multiplier in
 effect, ``contact.multipliers.normal``; recomputed here from the contact's own kinematics
@@ -152,12 +154,16 @@ def contact_compare(X, T, u_fem, r_fem, u_mini, f_mini, plates) -> list[dict]:
     faces = np.asarray(fem.TetMesh(X, T).boundary_faces)
     out = []
     for i, (name, _, nrm, _) in enumerate(plates):
+        cn = np.asarray(r_fem.contact_nodes)[i]
+        unit = np.asarray(nrm, float) / np.linalg.norm(nrm)
         pf, af = nodal_contact_pressures(
-            X + u_fem, faces, r_fem.reactions, np.asarray(r_fem.contact_nodes)[i], nrm
+            X + u_fem, faces, np.asarray(r_fem.contact_forces)[i][:, None] * unit, cn, nrm
         )
+        pe, ae = nodal_contact_pressures(X + u_fem, faces, r_fem.reactions, cn, nrm)
         act = np.linalg.norm(f_mini[i], axis=1) > 0
         pm, am = nodal_contact_pressures(X + u_mini, faces, f_mini[i], act, nrm)
         sf, sm = contact_pressure_summary(pf, af), contact_pressure_summary(pm, am)
+        se = contact_pressure_summary(pe, ae)
 
         def rel(a, b):
             return float(a / b - 1) if b else float("nan")
@@ -166,6 +172,7 @@ def contact_compare(X, T, u_fem, r_fem, u_mini, f_mini, plates) -> list[dict]:
             {
                 "plate": name,
                 "fem": sf,
+                "fem_equilibrium": se,
                 "mini": sm,
                 "mini_force_sum_N": float(f_mini[i].sum(axis=0) @ np.asarray(nrm)),
                 "fem_force_sum_N": float(
@@ -178,6 +185,7 @@ def contact_compare(X, T, u_fem, r_fem, u_mini, f_mini, plates) -> list[dict]:
                         for a, b in zip(sf["quintiles_kpa"], sm["quintiles_kpa"], strict=True)
                     ],
                     "robust_peak": rel(sf["robust_peak_kpa"], sm["robust_peak_kpa"]),
+                    "robust_peak_equilibrium": rel(se["robust_peak_kpa"], sm["robust_peak_kpa"]),
                     "max": rel(sf["max_kpa"], sm["max_kpa"]),
                     "tributary_area": rel(sf["tributary_area_mm2"], sm["tributary_area_mm2"]),
                 },

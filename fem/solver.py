@@ -200,7 +200,13 @@ class Result:
     contact_area_mm2 : (p,) float
         Deformed area of the boundary faces whose three nodes are all in contact.
     contact_pressure_kpa : (p, n) float
-        Contact force / tributary contact area per node (0 off contact), kPa.
+        ``contact_forces`` / the node's tributary area (0 off contact), kPa: a third of
+        the area of each of its boundary triangles, projected on the plane, so a rim
+        node's force is not divided by the fully-in-contact faces alone.
+    contact_forces : (p, n) float, N
+        Normal force each plane exerts on each node (compressive > 0, 0 off contact):
+        the reactions with the recovered pressure in place of the raw one, scaled to the
+        plane force (see :func:`_contact_forces`).  Summed, the plane force.
     J : (m,) float
         det F per tet.
     J_nodal : (n,) float
@@ -257,6 +263,7 @@ class Result:
     pressure_nodal_kpa: np.ndarray | None = None
     pressure_nodal_raw_kpa: np.ndarray | None = None
     pressure_raw_kpa: np.ndarray | None = None
+    contact_forces: np.ndarray | None = None
 
 
 class _System:
@@ -473,6 +480,51 @@ def _rotate(ev, R, rotated, pattern):
     return out
 
 
+def _contact_forces(system, x, react_mn, active, ps, pe, faces):
+    """Per plane: normal contact forces (N) from the recovered stress, pressures, areas, sets.
+
+    The equilibrium reactions of the contact nodes carry the volumetric pressure the
+    solution was found with, p̄ (the element mean of the raw nodal-J̄ pressure); at ν ≥
+    0.499 its checkerboard mode is reacted by the plates and puts a mesh-dependent spike on
+    the contact edge, growing with refinement (benchmarks/fem_contact_convergence.py).  The
+    contact forces here are the reactions with the recovered element pressure ``ps`` in
+    place of ``pe``: f_a + Σ_e (ps − pe)_e v_e ∇N_a (current volumes and gradients), scaled
+    per plane so that their normal sum is the equilibrium plate force.  The solution and
+    ``reactions`` are not touched.
+    """
+    n = system.n
+    grad, vol = reference_gradients(x, system.tets)
+    df = ((ps - pe) * vol)[:, None, None] * grad  # (m, 4, 3) mN
+    t = system.tets.ravel()
+    dfn = np.stack([np.bincount(t, df[:, :, k].ravel(), n) for k in range(3)], axis=1)
+    P = len(system.problem.planes)
+    cforce = np.zeros((P, n))
+    cpress = np.zeros((P, n))
+    carea = np.zeros(P)
+    cn = np.zeros((P, n), bool)
+    for i, (p, act) in enumerate(zip(system.problem.planes, active, strict=True)):
+        nrm = np.asarray(p.normal)
+        lam = react_mn[act] @ nrm  # mN, compressive > 0
+        lam_r = (react_mn[act] + dfn[act]) @ nrm
+        if lam_r.sum() > 0:
+            lam_r *= lam.sum() / lam_r.sum()
+        else:  # no net compression to share out: keep the equilibrium reactions
+            lam_r = lam
+        # contact area: boundary faces with all three nodes in contact (exact on a flat plane)
+        carea[i] = tributary_areas(x, faces[act[faces].all(axis=1)]).sum()
+        # a node's tributary area: a third of each of its boundary triangles, projected on
+        # the plane (rim nodes keep the triangles that leave the plate, so their force is
+        # not divided by too little area; a steep wall adds nothing)
+        a_face = 0.5 * np.abs(
+            np.cross(x[faces[:, 1]] - x[faces[:, 0]], x[faces[:, 2]] - x[faces[:, 0]]) @ nrm
+        )
+        a_node = np.bincount(faces.ravel(), np.repeat(a_face / 3.0, 3), n)[act]
+        cpress[i, act] = np.where(a_node > 0, lam_r / np.maximum(a_node, 1e-300), 0.0)  # kPa
+        cforce[i, act] = lam_r / MN_PER_N
+        cn[i] = act
+    return cforce, cpress, carea, cn
+
+
 def _result(system, cons_obj, u, load, active, ev, history, converged, state_path, t0, lin):
     pb = system.problem
     x = system.X + u
@@ -493,23 +545,11 @@ def _result(system, cons_obj, u, load, active, ev, history, converged, state_pat
     for i, (ids, _) in enumerate(pb.rollers):
         bforces[f"rollers[{i}]"] = react[np.asarray(ids)].sum(axis=0)
     faces = np.asarray(pb.mesh.boundary_faces)
-    area_all = tributary_areas(x, faces)
     P = len(pb.planes)
     pf = np.zeros((P, 3))
-    carea = np.zeros(P)
-    cpress = np.zeros((P, n))
-    cn = np.zeros((P, n), bool)
     for i, (p, act) in enumerate(zip(pb.planes, active, strict=True)):
         nrm = np.asarray(p.normal)
-        lam = react_mn[act] @ nrm  # mN, compressive > 0
-        pf[i] = lam.sum() * nrm / MN_PER_N
-        # contact area: boundary faces with all three nodes in contact (exact on a flat plane)
-        cf = faces[act[faces].all(axis=1)]
-        area = tributary_areas(x, cf)
-        carea[i] = area.sum()
-        a_node = np.where(area[act] > 0, area[act], area_all[act])
-        cpress[i, act] = lam / np.maximum(a_node, 1e-300)  # mN/mm² = kPa
-        cn[i] = act
+        pf[i] = (react_mn[act] @ nrm).sum() * nrm / MN_PER_N
     F = deformation_gradient(x, system.tets, system.dN)
     J = np.linalg.det(F)
     from .material import element_part
@@ -524,6 +564,7 @@ def _result(system, cons_obj, u, load, active, ev, history, converged, state_pat
     else:
         pn_raw = nodal_projection(pe, system.tets, system.V, n)
         pn, ps = recover_pressure(system.tets, system.V, n, p_elem=pe, **where)
+    cforce, cpress, carea, cn = _contact_forces(system, x, react_mn, active, ps, pe, faces)
     FFt = np.einsum("mij,mkj->mik", F, F)
     sig = (system.mu / J)[:, None, None] * (
         al[:, None, None] * FFt + be[:, None, None] * np.eye(3)
@@ -539,6 +580,7 @@ def _result(system, cons_obj, u, load, active, ev, history, converged, state_pat
         contact_nodes=_ro(cn),
         contact_area_mm2=_ro(carea),
         contact_pressure_kpa=_ro(cpress),
+        contact_forces=_ro(cforce),
         J=_ro(J),
         J_nodal=_ro(Ja),
         pressure_kpa=_ro(ps),

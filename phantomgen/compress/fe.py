@@ -1519,17 +1519,27 @@ def contact_pressure_summary(pressure_kpa: np.ndarray, area_mm2: np.ndarray) -> 
 
 
 def contact_pressures(mesh, res, normals) -> list[dict]:
-    """:func:`contact_pressure_summary` per plate of an FE result (one dict per plane)."""
+    """:func:`contact_pressure_summary` per plate of an FE result (one dict per plane).
+
+    The nodal forces are ``fem.Result.contact_forces`` (the reactions with the recovered
+    pressure: free of the contact-edge spike of the raw pressure's checkerboard at ν ≥
+    0.499, see docs/fem.md), or the reactions for a result without them.
+    """
     reactions = getattr(res, "reactions", None)
     contact = getattr(res, "contact_nodes", None)
+    normal_forces = getattr(res, "contact_forces", None)
     out = []
     for i, nrm in enumerate(normals):
         if reactions is None or contact is None:
             out.append(contact_pressure_summary(np.zeros(0), np.zeros(0)))
             continue
         x = np.asarray(mesh.nodes) + np.asarray(res.displacement)
+        forces = reactions
+        if normal_forces is not None:
+            unit = np.asarray(nrm, dtype=np.float64) / np.linalg.norm(nrm)
+            forces = np.asarray(normal_forces)[i][:, None] * unit
         p, a = nodal_contact_pressures(
-            x, np.asarray(mesh.boundary_faces), reactions, np.asarray(contact)[i], nrm
+            x, np.asarray(mesh.boundary_faces), forces, np.asarray(contact)[i], nrm
         )
         out.append(contact_pressure_summary(p, a))
     return out

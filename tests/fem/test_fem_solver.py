@@ -109,6 +109,52 @@ def test_cube_between_rigid_plates_matches_closed_form(nu, s):
     # uniform contact pressure equals the Cauchy stress |P| / t²
     p = r.contact_pressure_kpa[1][r.contact_nodes[1]]
     assert np.median(p) == pytest.approx(-P / t**2, rel=5e-2)
+    # homogeneous state: the recovered pressure is the raw one, so the contact forces are
+    # the reactions' normal components, and they sum to the plate force
+    for i, pl in enumerate(planes):
+        act = r.contact_nodes[i]
+        lam = r.reactions[act] @ np.asarray(pl.normal)
+        assert np.allclose(r.contact_forces[i][act], lam, rtol=1e-6, atol=1e-9 * abs(lam).max())
+        assert r.contact_forces[i].sum() == pytest.approx(np.linalg.norm(r.plane_forces[i]))
+
+
+@pytest.mark.slow
+def test_contact_pressure_peak_is_the_same_on_both_plates_of_a_mirror_symmetric_squeeze():
+    """A half-ellipsoid 60 × 80 × 50 mm (5 184 tets) squeezed to 50 % by two plates moving
+    25 mm each, ν = 0.4999: the continuum's contact pressure is the same on both plates
+    (mirror symmetry in z; the mesh is not).  The raw reactions differ by ~12 % between
+    the plates at the 99th percentile (a contact-edge spike of the pressure checkerboard);
+    the recovered contact forces must not (< 3 %), and each plate's peak must lie within
+    10 % of felupe-MINI's converged paddle peak on this mesh (4.03 kPa,
+    benchmarks/results/fem_contact_convergence.json)."""
+    from fem.mesh import half_ellipsoid_mesh
+
+    mesh = half_ellipsoid_mesh((60.0, 80.0, 50.0), n=6)
+    X = mesh.nodes
+    tol = 1e-9 * np.ptp(X)
+    rollers = [
+        (np.flatnonzero(X[:, 0] < tol), (1.0, 0.0, 0.0)),
+        (np.flatnonzero(np.abs(X[:, 1]) < tol), (0.0, 1.0, 0.0)),
+    ]
+    planes = [
+        RigidPlane((0, 0, -50.0), (0, 0, 1.0), (0, 0, 25.0), name="support"),
+        RigidPlane((0, 0, 50.0), (0, 0, -1.0), (0, 0, -25.0), name="paddle"),
+    ]
+    law = NeoHookean.from_E_nu(5.0, 0.4999, form="uncoupled", volumetric="quadratic")
+    r = solve(Problem(mesh, {0: law}, rollers=rollers, planes=planes), steps=10, max_dload=0.1)
+    assert r.converged
+    peaks, raw = [], []
+    for i, pl in enumerate(planes):
+        act = r.contact_nodes[i]
+        p = r.contact_pressure_kpa[i][act]
+        area = r.contact_forces[i][act] * 1000.0 / p
+        peaks.append(np.percentile(p, 99))
+        raw.append(np.percentile(1000.0 * (r.reactions[act] @ np.asarray(pl.normal)) / area, 99))
+        assert r.contact_forces[i].sum() == pytest.approx(np.linalg.norm(r.plane_forces[i]))
+    assert abs(peaks[0] / peaks[1] - 1) < 0.03
+    assert abs(raw[0] / raw[1] - 1) > 0.08  # what the recovery removes
+    for pk in peaks:
+        assert pk == pytest.approx(4.03, rel=0.10)
 
 
 def test_patch_test_affine_field_is_exact():
