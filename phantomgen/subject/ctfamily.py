@@ -965,6 +965,18 @@ def _fit_volume(volume_ml: float, spacing, max_voxels: float) -> float:
     return float(min(volume_ml, max(cap, 60.0)))
 
 
+#: Skin thickness in breast CT, mean and standard deviation, mm (Huang et al., Med Phys
+#: 35:1199, 2008: 1.45 ± 0.30 mm over 100 breasts), and the family's range.
+SKIN_MEAN_SD_MM = (1.45, 0.30)
+SKIN_RANGE_MM = (0.8, 2.5)
+
+
+def _draw_skin(rng: np.random.Generator) -> float:
+    """A skin thickness (mm, 0.01 mm steps) from Huang et al.'s distribution, clipped."""
+    m, sd = SKIN_MEAN_SD_MM
+    return round(float(np.clip(rng.normal(m, sd), *SKIN_RANGE_MM)), 2)
+
+
 def family(n: int = 24, seed: int = 0, *, max_voxels: float = 20e6) -> list[CTCase]:
     """``n`` (>= 24) varied CT cases; the first 24 are a fixed design, the rest drawn.
 
@@ -972,40 +984,45 @@ def family(n: int = 24, seed: int = 0, *, max_voxels: float = 20e6) -> list[CTCa
     appears (module docstring): both generators (12 each), every scale, cupping model and
     centre, noise profile, anisotropic blur, off-centre and cut breasts, a padded circular
     field of view, voxels 0.2-0.5 mm (anisotropic), skin 0.8-2.5 mm, glandular fraction
-    5-60 %.  Shape and texture parameters are drawn from ``seed``; volumes are capped so a
+    5-60 %.  The skin of the cases that do not test a thin or thick skin is drawn from
+    Huang et al.'s 1.45 ± 0.30 mm (:data:`SKIN_MEAN_SD_MM`), so a rule that assumes
+    1.45 mm is not handed the truth.  Shape and texture parameters are drawn from ``seed``; volumes are capped so a
     case is about ``max_voxels`` at most (200-500 mL at 0.3-0.5 mm).
     """
     n = int(n)
     if n < 24:
         raise CTFamilyError(f"family needs n >= 24 cases, got {n}")
     rng = np.random.default_rng(seed)
-    # id, anatomy, volume, gf, skin, spacing, scale, cupping, centre, strength,
+    # skin: the design's thin / thick / seed-like values, else drawn from Huang et al.'s
+    # breast-CT measurement (own stream, so the other draws do not move)
+    rng_skin = np.random.default_rng([seed, 1])
+    # id, anatomy, volume, gf, skin (None: drawn), spacing, scale, cupping, centre, strength,
     # noise, sigma, psf (z, y, x), offset (z, y), cut, pad
     design = [
-        ("sq-hu-plain", "superquadric", 300, 0.20, 1.45, (0.4, 0.4, 0.5), "hu", "none", "breast", 0.0, "uniform", 0.15, (0.5, 0.5, 1.0), (0, 0), 0, None),  # noqa: E501
+        ("sq-hu-plain", "superquadric", 300, 0.20, None, (0.4, 0.4, 0.5), "hu", "none", "breast", 0.0, "uniform", 0.15, (0.5, 0.5, 1.0), (0, 0), 0, None),  # noqa: E501
         ("sy-hu10000-seedlike", "synth", 300, 0.20, 1.5, (0.3, 0.3, 0.5), "hu10000", "poly", "breast", 1.5, "chest_wall", 0.2, (0.5, 0.5, 1.0), (0, 0), 0, None),  # noqa: E501
-        ("sy-hu10000-volcentre", "synth", 350, 0.15, 1.45, (0.3, 0.3, 0.5), "hu10000", "poly", "volume", 1.5, "chest_wall", 0.25, (0.6, 0.6, 1.2), (8, -10), 0, None),  # noqa: E501
+        ("sy-hu10000-volcentre", "synth", 350, 0.15, None, (0.3, 0.3, 0.5), "hu10000", "poly", "volume", 1.5, "chest_wall", 0.25, (0.6, 0.6, 1.2), (8, -10), 0, None),  # noqa: E501
         ("sq-hu1000-exp", "superquadric", 400, 0.10, 1.2, (0.4, 0.4, 0.4), "hu1000", "exp", "breast", 2.0, "uniform", 0.2, (0.6, 0.6, 0.6), (0, 0), 0, None),  # noqa: E501
         ("sq-mu-cw", "superquadric", 250, 0.30, 2.0, (0.3, 0.3, 0.5), "mu_cm", "poly", "breast", 1.0, "chest_wall", 0.2, (0.5, 0.5, 1.0), (0, 0), 0, None),  # noqa: E501
-        ("sy-mu-streaks", "synth", 300, 0.25, 1.45, (0.35, 0.35, 0.5), "mu_cm", "none", "breast", 0.0, "streaks", 0.15, (0.5, 0.5, 1.0), (0, 0), 0, None),  # noqa: E501
-        ("sq-dicom-corr", "superquadric", 350, 0.20, 1.45, (0.4, 0.4, 0.5), "dicom", "poly", "volume", 1.0, "correlated", 0.25, (0.4, 0.4, 0.8), (0, 0), 0, -3024.0),  # noqa: E501
-        ("sy-dicom-pad", "synth", 300, 0.20, 1.45, (0.3, 0.3, 0.5), "dicom", "exp", "breast", 1.5, "uniform", 0.2, (0.5, 0.5, 1.0), (0, 0), 0, -1024.0),  # noqa: E501
-        ("sq-hu-dense60", "superquadric", 200, 0.60, 1.45, (0.3, 0.3, 0.5), "hu", "poly", "breast", 1.0, "uniform", 0.15, (0.5, 0.5, 1.0), (0, 0), 0, None),  # noqa: E501
-        ("sy-hu-dense50", "synth", 250, 0.50, 1.45, (0.3, 0.3, 0.5), "hu", "poly", "breast", 1.0, "uniform", 0.15, (0.5, 0.5, 1.0), (0, 0), 0, None),  # noqa: E501
-        ("sq-hu1000-fatty5", "superquadric", 450, 0.05, 1.45, (0.45, 0.45, 0.5), "hu1000", "none", "breast", 0.0, "uniform", 0.15, (0.5, 0.5, 1.0), (0, 0), 0, None),  # noqa: E501
-        ("sy-hu1000-fatty6", "synth", 450, 0.06, 1.45, (0.45, 0.45, 0.5), "hu1000", "poly", "breast", 1.0, "chest_wall", 0.15, (0.5, 0.5, 1.0), (0, 0), 0, None),  # noqa: E501
+        ("sy-mu-streaks", "synth", 300, 0.25, None, (0.35, 0.35, 0.5), "mu_cm", "none", "breast", 0.0, "streaks", 0.15, (0.5, 0.5, 1.0), (0, 0), 0, None),  # noqa: E501
+        ("sq-dicom-corr", "superquadric", 350, 0.20, None, (0.4, 0.4, 0.5), "dicom", "poly", "volume", 1.0, "correlated", 0.25, (0.4, 0.4, 0.8), (0, 0), 0, -3024.0),  # noqa: E501
+        ("sy-dicom-pad", "synth", 300, 0.20, None, (0.3, 0.3, 0.5), "dicom", "exp", "breast", 1.5, "uniform", 0.2, (0.5, 0.5, 1.0), (0, 0), 0, -1024.0),  # noqa: E501
+        ("sq-hu-dense60", "superquadric", 200, 0.60, None, (0.3, 0.3, 0.5), "hu", "poly", "breast", 1.0, "uniform", 0.15, (0.5, 0.5, 1.0), (0, 0), 0, None),  # noqa: E501
+        ("sy-hu-dense50", "synth", 250, 0.50, None, (0.3, 0.3, 0.5), "hu", "poly", "breast", 1.0, "uniform", 0.15, (0.5, 0.5, 1.0), (0, 0), 0, None),  # noqa: E501
+        ("sq-hu1000-fatty5", "superquadric", 450, 0.05, None, (0.45, 0.45, 0.5), "hu1000", "none", "breast", 0.0, "uniform", 0.15, (0.5, 0.5, 1.0), (0, 0), 0, None),  # noqa: E501
+        ("sy-hu1000-fatty6", "synth", 450, 0.06, None, (0.45, 0.45, 0.5), "hu1000", "poly", "breast", 1.0, "chest_wall", 0.15, (0.5, 0.5, 1.0), (0, 0), 0, None),  # noqa: E501
         ("sq-hu-thinskin", "superquadric", 200, 0.20, 0.8, (0.25, 0.25, 0.4), "hu", "none", "breast", 0.0, "uniform", 0.15, (0.4, 0.4, 0.8), (0, 0), 0, None),  # noqa: E501
         ("sy-hu10000-thinskin", "synth", 200, 0.20, 0.8, (0.25, 0.25, 0.5), "hu10000", "poly", "breast", 1.0, "uniform", 0.15, (0.4, 0.4, 0.8), (0, 0), 0, None),  # noqa: E501
         ("sq-hu-thickskin", "superquadric", 350, 0.20, 2.5, (0.4, 0.4, 0.5), "hu", "poly", "breast", 1.0, "uniform", 0.2, (0.6, 0.6, 1.0), (0, 0), 0, None),  # noqa: E501
         ("sy-mu-thickskin", "synth", 350, 0.20, 2.5, (0.4, 0.4, 0.5), "mu_cm", "poly", "volume", 1.0, "uniform", 0.2, (0.6, 0.6, 1.0), (0, 0), 0, None),  # noqa: E501
-        ("sq-hu1000-offcentre", "superquadric", 300, 0.20, 1.45, (0.4, 0.4, 0.5), "hu1000", "poly", "volume", 2.0, "uniform", 0.2, (0.5, 0.5, 1.0), (15, 20), 0, None),  # noqa: E501
-        ("sy-hu-cut", "synth", 300, 0.20, 1.45, (0.4, 0.4, 0.5), "hu", "poly", "breast", 1.0, "uniform", 0.2, (0.5, 0.5, 1.0), (0, 0), 10, None),  # noqa: E501
-        ("sq-dicom-cut-pad", "superquadric", 350, 0.15, 1.45, (0.4, 0.4, 0.5), "dicom", "exp", "volume", 1.5, "chest_wall", 0.2, (0.5, 0.5, 1.0), (0, 5), 8, -3024.0),  # noqa: E501
-        ("sq-hu-fine02", "superquadric", 200, 0.25, 1.45, (0.2, 0.2, 0.5), "hu", "poly", "breast", 1.0, "uniform", 0.2, (0.4, 0.4, 1.0), (0, 0), 0, None),  # noqa: E501
-        ("sy-hu10000-coarse05", "synth", 400, 0.25, 1.45, (0.5, 0.5, 0.5), "hu10000", "poly", "breast", 1.0, "uniform", 0.2, (0.8, 0.8, 0.8), (0, 0), 0, None),  # noqa: E501
-        ("sq-mu-slicesblur", "superquadric", 300, 0.20, 1.45, (0.3, 0.3, 0.5), "mu_cm", "none", "breast", 0.0, "uniform", 0.15, (0.3, 0.3, 2.0), (0, 0), 0, None),  # noqa: E501
-        ("sy-hu-inplaneblur", "synth", 300, 0.20, 1.45, (0.3, 0.3, 0.5), "hu", "none", "breast", 0.0, "correlated", 0.3, (1.2, 1.2, 0.5), (0, 0), 0, None),  # noqa: E501
-        ("sq-hu10000-strong", "superquadric", 300, 0.30, 1.45, (0.35, 0.35, 0.5), "hu10000", "poly", "breast", 3.0, "streaks", 0.2, (0.5, 0.5, 1.0), (0, 0), 0, None),  # noqa: E501
+        ("sq-hu1000-offcentre", "superquadric", 300, 0.20, None, (0.4, 0.4, 0.5), "hu1000", "poly", "volume", 2.0, "uniform", 0.2, (0.5, 0.5, 1.0), (15, 20), 0, None),  # noqa: E501
+        ("sy-hu-cut", "synth", 300, 0.20, None, (0.4, 0.4, 0.5), "hu", "poly", "breast", 1.0, "uniform", 0.2, (0.5, 0.5, 1.0), (0, 0), 10, None),  # noqa: E501
+        ("sq-dicom-cut-pad", "superquadric", 350, 0.15, None, (0.4, 0.4, 0.5), "dicom", "exp", "volume", 1.5, "chest_wall", 0.2, (0.5, 0.5, 1.0), (0, 5), 8, -3024.0),  # noqa: E501
+        ("sq-hu-fine02", "superquadric", 200, 0.25, None, (0.2, 0.2, 0.5), "hu", "poly", "breast", 1.0, "uniform", 0.2, (0.4, 0.4, 1.0), (0, 0), 0, None),  # noqa: E501
+        ("sy-hu10000-coarse05", "synth", 400, 0.25, None, (0.5, 0.5, 0.5), "hu10000", "poly", "breast", 1.0, "uniform", 0.2, (0.8, 0.8, 0.8), (0, 0), 0, None),  # noqa: E501
+        ("sq-mu-slicesblur", "superquadric", 300, 0.20, None, (0.3, 0.3, 0.5), "mu_cm", "none", "breast", 0.0, "uniform", 0.15, (0.3, 0.3, 2.0), (0, 0), 0, None),  # noqa: E501
+        ("sy-hu-inplaneblur", "synth", 300, 0.20, None, (0.3, 0.3, 0.5), "hu", "none", "breast", 0.0, "correlated", 0.3, (1.2, 1.2, 0.5), (0, 0), 0, None),  # noqa: E501
+        ("sq-hu10000-strong", "superquadric", 300, 0.30, None, (0.35, 0.35, 0.5), "hu10000", "poly", "breast", 3.0, "streaks", 0.2, (0.5, 0.5, 1.0), (0, 0), 0, None),  # noqa: E501
     ]  # fmt: skip
     cases = []
     for i, (
@@ -1026,6 +1043,8 @@ def family(n: int = 24, seed: int = 0, *, max_voxels: float = 20e6) -> list[CTCa
         cut,
         pad,
     ) in enumerate(design):
+        if skin is None:
+            skin = _draw_skin(rng_skin)
         extra = _draw_shape(rng)
         extra.update(
             energy_kev=float(rng.uniform(40.0, 65.0)),

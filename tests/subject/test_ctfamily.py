@@ -447,6 +447,13 @@ def test_family_covers_the_scanner_properties():
     assert any(s[0] != s[2] for s in sp)
     skins = [c.skin_mm for c in cases]
     assert min(skins) == pytest.approx(0.8) and max(skins) == pytest.approx(2.5)
+    # the skins not set by the design are drawn (Huang et al. 1.45 ± 0.30 mm), so a fixed
+    # 1.45 mm (the plain baseline's) is the truth of at most two cases
+    assert sum(abs(s - 1.45) < 1e-9 for s in skins) <= 2
+    assert len(set(skins)) >= 15
+    drawn = [s for s in skins if s not in (0.8, 1.2, 1.5, 2.0, 2.5)]
+    assert np.mean(drawn) == pytest.approx(1.45, abs=0.15)
+    assert 0.15 < np.std(drawn) < 0.45
     gfs = [c.glandular_fraction for c in cases]
     assert min(gfs) == pytest.approx(0.05) and max(gfs) == pytest.approx(0.6)
     assert all(150 <= c.volume_ml <= 500 for c in cases)
