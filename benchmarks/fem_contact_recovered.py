@@ -16,8 +16,10 @@ gradients), then scaled per plate so that their normal sum is the equilibrium pl
 and summarised like the benchmark does.  MINI's summaries are read from
 benchmarks/results/fem_pressure.json (same problem, mesh and ν), so felupe is not rerun.
 
-Not adopted in fem (docs/fem.md): it brings the paddle's robust peak within 0.4–2.7 % of
-MINI's but takes the support plate's 10–14 % below it, also at ν = 0.49.
+It brings the paddle's robust peak within 0.4–2.7 % of MINI's and takes the support
+plate's 10–14 % below it, also at ν = 0.49; ``benchmarks/fem_contact_convergence.py``
+then showed that MINI's support peak is the one that does not converge (the problem is
+mirror symmetric), and fem adopted the rule as ``Result.contact_forces`` (docs/fem.md).
 """
 
 # ruff: noqa: E402
