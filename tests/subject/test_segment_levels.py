@@ -99,6 +99,16 @@ def test_levels_of_a_dense_noisy_padded_histogram():
     assert padded.air == pytest.approx(AIR, abs=1.0)
     assert padded.adipose == pytest.approx(ADIPOSE, abs=1.0)
     assert padded.prethreshold > 10000.0 - 3024.0
+    # the same with 0.02 % of the voxels strewn between the padding and the air (noise
+    # outliers of a reconstruction): still padding, not the air peak (before: the padding
+    # was taken for air and the air for adipose)
+    strewn = _histogram_volume(10.0, pad=0.2).ravel()
+    k = int(2e-4 * strewn.size)
+    strewn[:k] = np.random.default_rng(5).uniform(10000.0 - 3024.0 + 1.0, AIR - 50.0, k)
+    lv = estimate_levels(strewn.reshape(60, 60, 56))
+    assert lv.confidence["dropped_padding"] > 0.19 * lv.confidence["samples"]
+    assert lv.air == pytest.approx(AIR, abs=1.0)
+    assert lv.adipose == pytest.approx(ADIPOSE, abs=1.0)
 
 
 def test_levels_are_deterministic_and_leave_the_input_alone():

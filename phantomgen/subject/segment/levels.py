@@ -13,7 +13,8 @@ Method (deterministic: a fixed stride subsample, no random initialisation):
    most ``max_samples``); values equal to the sample's minimum or maximum that hold more
    than 0.2 % of it are dropped (a reconstruction's constant padding outside the field of
    view, clipping) when they lie apart from the rest (a gap of more than 5 % of the
-   rest's range; a noise-free air at the minimum is kept).
+   rest's range between the spike and the rest's 0.1 % quantile, so a few noise outliers
+   between them do not hide it; a noise-free air at the minimum is kept).
 2. **Air–tissue split**: Otsu's threshold of the sample (the air and tissue classes are
    large and far apart on every scale), refined to the **valley** -- the lowest point of
    the smoothed histogram between the air peak (the highest bin below the split) and
@@ -229,7 +230,9 @@ def estimate_levels(values, *, max_samples: int = 2_000_000, nbins: int = 1024) 
             continue
         rest = x[~same]
         r_lo, r_hi = np.quantile(rest, [1e-3, 1 - 1e-3])
-        gap = float(rest.min() - end) if end < rest.min() else float(end - rest.max())
+        # the gap to the rest's robust end, not to its extreme voxel: a few noise outliers
+        # of the air between the padding and the air peak must not hide the padding
+        gap = float(r_lo - end) if end < r_lo else float(end - r_hi)
         if r_hi > r_lo and gap > 0.05 * float(r_hi - r_lo):  # a spike apart: padding
             x = rest
             dropped += cnt
