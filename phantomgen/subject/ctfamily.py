@@ -966,7 +966,8 @@ def _fit_volume(volume_ml: float, spacing, max_voxels: float) -> float:
 
 
 #: Skin thickness in breast CT, mean and standard deviation, mm (Huang et al., Med Phys
-#: 35:1199, 2008: 1.45 ± 0.30 mm over 100 breasts), and the family's range.
+#: 35(4):1199, 2008: 1.45 ± 0.30 mm; on another scanner Vedantham et al., Med Phys 2013,
+#: doi:10.1118/1.4793257: 1.44 ± 0.25 mm, range 0.87-2.34 mm, 137 breasts); the range.
 SKIN_MEAN_SD_MM = (1.45, 0.30)
 SKIN_RANGE_MM = (0.8, 2.5)
 
@@ -986,8 +987,9 @@ def family(n: int = 24, seed: int = 0, *, max_voxels: float = 20e6) -> list[CTCa
     field of view, voxels 0.2-0.5 mm (anisotropic), skin 0.8-2.5 mm, glandular fraction
     5-60 %.  The skin of the cases that do not test a thin or thick skin is drawn from
     Huang et al.'s 1.45 ± 0.30 mm (:data:`SKIN_MEAN_SD_MM`), so a rule that assumes
-    1.45 mm is not handed the truth.  Shape and texture parameters are drawn from ``seed``; volumes are capped so a
-    case is about ``max_voxels`` at most (200-500 mL at 0.3-0.5 mm).
+    1.45 mm is not handed the truth.  Shape and texture parameters are drawn from
+    ``seed``; volumes are capped so a case is about ``max_voxels`` at most (200-500 mL
+    at 0.3-0.5 mm).
     """
     n = int(n)
     if n < 24:
