@@ -12,8 +12,9 @@ pull; ``snap_chest_wall`` and the rim-keeping remeshing (``compress.tetmesh``) f
 Per size: the tets, whether the former check (:func:`phantomgen.compress.fe.chest_wall_nodes`
 with 2 % of the median edge) accepts the unsnapped mesh, the snapped nodes and the largest
 snap distance, whether the compression succeeded, the paddle force, the contact pressures
-(mean; the tributary-area quintiles, robust peak and max; and the former peak, the solver's
-``contact_pressure_kpa`` max, which divides rim forces by fully-in-contact faces only) and
+(mean; the tributary-area quintiles, robust peak and max; and ``former_peak``, the solver's
+``contact_pressure_kpa`` max, which divided rim forces by fully-in-contact faces only until
+fem's ``contact_forces``: since then it uses the same tributary areas and equals the max) and
 the wall time.  A size whose FE solve converged but whose carried surfaces a check refused
 (``FECheckError``: on the coarser meshes the wall pull, docs/compression.md "Checks that can
 fail") is rerun with ``max_wall_pull_mm`` relaxed (``--relaxed-wall-pull``, default 9.9 mm,
