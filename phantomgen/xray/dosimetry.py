@@ -9,7 +9,7 @@ Model
 - **Geometry.**  A compressed breast of thickness T (mm) with a semicircular cross-section of
   radius R (mm): the half-cylinder ``x >= 0, x² + y² <= R², 0 <= z <= T``, chest wall in the plane
   ``x = 0`` (phantom frame of DESIGN.md; the beam enters at ``z = 0`` and travels towards +z).
-  A skin layer of thickness s (default 1.45 mm, Huang et al., Med Phys 35:5190, 2008) covers the
+  A skin layer of thickness s (default 1.45 mm, Huang et al., Med Phys 35(4):1199, 2008) covers the
   top, the bottom and the curved edge; the chest-wall face has none.  The interior
   (``x >= 0, x² + y² <= (R - s)², s <= z <= T - s``) is a homogeneous mixture *by weight* of
   glandular and adipose tissue (Hammerstein 1979 by default, the ``glandular``/``adipose`` aliases
