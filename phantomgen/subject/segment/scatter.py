@@ -239,6 +239,31 @@ def _lower_sigma(dev: np.ndarray, s: np.ndarray, ns: int, floor: float = 1.0) ->
     return np.maximum(np.interp(idx, idx[good], sig[good]), floor)
 
 
+def _adipose_level(xc, ref, s, ns, k_select, unit, fallbacks):
+    """Adipose level and per-slice noise (``_lower_sigma``) of cupping-corrected values.
+
+    ``xc`` (n,) corrected values of slices ``s``; ``ref`` the field's reference level.  The
+    level is ``ref`` plus the lowest peak of the voxels within ``-4 σ … k_select σ`` of the
+    first estimate (the lowest peak of all of them when 100 or fewer remain: appended to
+    ``fallbacks``).  Returns ``(level, sigma (ns,))``.
+    """
+    e = xc - ref
+    m = _lowest_peak(e, unit=unit)
+    sig = _lower_sigma(e - m, s, ns, floor=unit)
+    sel = (e - m < k_select * sig[s]) & (e - m > -4.0 * sig[s])
+    if sel.sum() > 100:
+        level = ref + _lowest_peak(e[sel], unit=unit)
+    else:
+        level = ref + m
+        fallbacks.append(
+            {
+                "failed": f"{int(sel.sum())} voxels classified adipose (need 101)",
+                "used": "the lowest peak of all corrected values",
+            }
+        )
+    return level, _lower_sigma(xc - level, s, ns, floor=unit)
+
+
 def adipose_cupping_fit(
     values: np.ndarray,
     breast: np.ndarray,
@@ -395,21 +420,7 @@ def adipose_cupping_fit(
         )
     # the adipose level and noise on the corrected values
     xc = x - (np.polyval(coef, rr) - coef[-1])
-    e = xc - coef[-1]
-    m = _lowest_peak(e, unit=unit)
-    sig = _lower_sigma(e - m, s, ns, floor=unit)
-    sel = (e - m < k_select * sig[s]) & (e - m > -4.0 * sig[s])
-    if sel.sum() > 100:
-        level = coef[-1] + _lowest_peak(e[sel], unit=unit)
-    else:
-        level = coef[-1] + m
-        fallbacks.append(
-            {
-                "failed": f"{int(sel.sum())} voxels classified adipose (need 101)",
-                "used": "the lowest peak of all corrected values",
-            }
-        )
-    sig = _lower_sigma(xc - level, s, ns, floor=unit)
+    level, sig = _adipose_level(xc, coef[-1], s, ns, k_select, unit, fallbacks)
     out = _subtract_profile(v, b, r, coef)
     info.update(
         coeffs_mm=[float(c) for c in coef],
@@ -782,21 +793,7 @@ def adipose_field_fit(
         ref = float(coef[0])
     fx = _field_at(u_s, w_s, t_s, terms, coef) - ref
     xc = x - fx
-    e = xc - ref
-    m = _lowest_peak(e, unit=unit)
-    sig = _lower_sigma(e - m, s_idx, ns, floor=unit)
-    sel = (e - m < k_select * sig[s_idx]) & (e - m > -4.0 * sig[s_idx])
-    if sel.sum() > 100:
-        level = ref + _lowest_peak(e[sel], unit=unit)
-    else:
-        level = ref + m
-        fallbacks.append(
-            {
-                "failed": f"{int(sel.sum())} voxels classified adipose (need 101)",
-                "used": "the lowest peak of all corrected values",
-            }
-        )
-    sig = _lower_sigma(xc - level, s_idx, ns, floor=unit)
+    level, sig = _adipose_level(xc, ref, s_idx, ns, k_select, unit, fallbacks)
     field = _field_volume(v.shape, frame, terms, coef)
     field -= np.float32(ref)
     out = np.empty(v.shape, dtype=np.float32)
