@@ -324,6 +324,61 @@ def cmd_run(args) -> int:
     return 0
 
 
+def cmd_population(args) -> int:
+    from dataclasses import asdict
+
+    from tqdm import tqdm
+
+    from phantomgen.population.cohort import run_cohort
+    from phantomgen.population.spec import load_spec
+    from templates.cohort import CohortSubjects
+
+    spec = load_spec(args.spec)
+    only = None
+    if args.only is not None:
+        try:
+            only = [int(t) for t in args.only.split(",") if t.strip()]
+        except ValueError:
+            raise UsageError(
+                f"--only wants patient indices like 17 or 3,5,8, got {args.only!r}"
+            ) from None
+    subjects = CohortSubjects(**asdict(spec.subject))
+    bar = tqdm(total=spec.cohort.size if only is None else len(only), desc="patients",
+               unit="patient")
+
+    def report(state: dict) -> None:
+        bar.n = state["done"] + state["failed"]
+        bar.set_postfix_str(
+            f"done {state['done']}, failed {state['failed']}, running {state['running']}",
+            refresh=False,
+        )
+        bar.refresh()
+
+    try:
+        summary = run_cohort(
+            spec,
+            args.out,
+            subjects,
+            scheduler=args.scheduler,
+            n_workers=args.workers,
+            resume=args.resume,
+            only=only,
+            progress=report,
+        )
+    except KeyboardInterrupt:
+        bar.close()
+        print(f"interrupted; finished patients are kept: continue with "
+              f"phantomgen population {args.spec} --out {args.out} --resume", file=sys.stderr)
+        return 130
+    bar.close()
+    print(
+        f"wrote {summary['manifest']}: {summary['ok']} of {summary['total']} patients ok, "
+        f"{summary['failed']} failed, {summary['pending']} pending; report "
+        f"{Path(args.out) / 'report.html'}"
+    )
+    return 0 if summary["failed"] == 0 and summary["pending"] == 0 else 1
+
+
 def cmd_morph(args) -> int:
     from phantomgen.core.folder import write_phantom
     from templates import MorphRequest, draw_size_density, load_library, morph
@@ -665,6 +720,21 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--no-dbt", action="store_true", help="the DM image only, no DBT sweep")
     r.set_defaults(func=cmd_run)
 
+    pp = sub.add_parser(
+        "population", help="a virtual-patient cohort from a TOML spec, on dask.distributed"
+    )
+    pp.add_argument("spec", help="cohort spec TOML (docs/population.toml is an example)")
+    pp.add_argument("--out", required=True, help="cohort folder")
+    pp.add_argument(
+        "--scheduler", default=None, help="address of a running dask scheduler (tcp://HOST:PORT)"
+    )
+    pp.add_argument(
+        "--workers", type=int, default=None, help="local worker processes (default: cores)"
+    )
+    pp.add_argument("--resume", action="store_true", help="continue an interrupted cohort")
+    pp.add_argument("--only", default=None, help="make only these patient indices (17 or 3,5,8)")
+    pp.set_defaults(func=cmd_population)
+
     o = sub.add_parser("morph", help="morph library templates into a breast of any size/density")
     o.add_argument("--volume", type=float, default=None, help="breast volume, mL (default: drawn)")
     o.add_argument(
@@ -781,6 +851,8 @@ def _output(args) -> tuple[Path, str, str] | None:
     "library" (``None``: the command writes nothing)."""
     if args.command == "project":
         return Path(args.path_length), "file", "--path-length"
+    if args.command == "population":  # run_cohort checks and locks its folder itself
+        return None
     if args.command == "ct":
         return Path(args.out), "file", "--out"
     if args.command == "templates":

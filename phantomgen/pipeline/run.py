@@ -76,6 +76,10 @@ class RunConfig:
         a few hundred MB; 1 = native pitch).
     image_seed : int
         Noise seed of the images.
+    aec_detector_kerma_ugy : float
+        The AEC target (:class:`~phantomgen.xray.imaging.ExposureSettings`).
+    dbt_dose_factor : float
+        DBT sweep mAs over the DM AEC mAs.
     fe : FEOptions or None
         FE settings other than thickness, force and view (default: ``FEOptions()``'s).
     """
@@ -90,6 +94,8 @@ class RunConfig:
     dbt: bool = True
     dbt_binning: int = 2
     image_seed: int = 0
+    aec_detector_kerma_ugy: float = 250.0
+    dbt_dose_factor: float = 1.0
     fe: FEOptions | None = None
 
     def __post_init__(self):
@@ -114,6 +120,10 @@ class RunConfig:
                 f"thickness (--thickness) must be at least {MIN_THICKNESS_MM:g} mm (clinical "
                 f"compressed thicknesses are ~20-90 mm), got {t!r}"
             )
+        ExposureSettings(  # checks the dose settings now, not after the compression
+            aec_detector_kerma_ugy=self.aec_detector_kerma_ugy,
+            dbt_dose_factor=self.dbt_dose_factor,
+        )
         if self.compression == "fe":
             self.fe_options()  # FEOptions checks the force and its own settings
 
@@ -133,6 +143,8 @@ class RunConfig:
             "dbt": self.dbt,
             "dbt_binning": self.dbt_binning,
             "image_seed": self.image_seed,
+            "aec_detector_kerma_ugy": self.aec_detector_kerma_ugy,
+            "dbt_dose_factor": self.dbt_dose_factor,
             "fe": asdict(self.fe_options()) if self.compression == "fe" else None,
         }
 
@@ -228,7 +240,14 @@ def run(
 
     # 2. Compression (FE by default; the seed's simple model as baseline).
     t0 = time.perf_counter()
-    imaging_keys = ("imaging", "dbt", "dbt_binning", "image_seed")
+    imaging_keys = (
+        "imaging",
+        "dbt",
+        "dbt_binning",
+        "image_seed",
+        "aec_detector_kerma_ugy",
+        "dbt_dose_factor",
+    )
     comp_params = {k: v for k, v in params.items() if k not in imaging_keys}
     comp_digest = _digest({"subject": subject_digest, **comp_params, "v": __version__})
     comp_dir = out / "compressed"
@@ -300,13 +319,19 @@ def run(
             compressed,
             systems[mode],
             mode,
-            config.image_seed,
+            ExposureSettings(
+                seed=config.image_seed,
+                aec_detector_kerma_ugy=config.aec_detector_kerma_ugy,
+                dbt_dose_factor=config.dbt_dose_factor,
+            ),
             _digest(
                 {
                     "c": comp_digest,
                     "system": asdict(systems[mode]),
                     "mode": mode,
                     "seed": config.image_seed,
+                    "aec": config.aec_detector_kerma_ugy,
+                    "dbt_dose": config.dbt_dose_factor,
                 }
             ),
             lambda k, view, files=view_files[mode]: _load_lengths(files[k], names),
@@ -369,7 +394,7 @@ def _load_lengths(path: Path, names: list[str]) -> np.ndarray:
         return np.stack([z[n] for n in names])
 
 
-def _image(folder, compressed, system, mode, seed, stamp, lengths_of, report) -> dict:
+def _image(folder, compressed, system, mode, exposure, stamp, lengths_of, report) -> dict:
     """One mode's images and record (``images/{mode}.json``), reused when its digest matches."""
     meta_path = folder / f"{mode}.json"
     record = None
@@ -386,7 +411,7 @@ def _image(folder, compressed, system, mode, seed, stamp, lengths_of, report) ->
             compressed,
             system,
             mode,
-            ExposureSettings(seed=seed),
+            exposure,
             progress=report,
             path_lengths_of=lengths_of,
         )

@@ -1,0 +1,556 @@
+"""Run a cohort on dask.distributed: one task per patient, nothing lost, resumable.
+
+Layout of a cohort folder ``DIR``::
+
+    cohort.json                 the spec, its digest and the software version
+    manifest.csv                one row per patient (rewritten atomically as patients finish)
+    report.html                 distributions and DM thumbnails (at the end of every run)
+    patients/patient-0017/      one patient, renamed into place when complete:
+        patient.json            its seeds, drawn parameters and key results (no wall times)
+        timings.json            every wall-clock figure of its records (the one file that
+                                differs between two runs of the same spec)
+        thumbnail.png           its first DM, 256 px high
+        subject/                the uncompressed subject (kept with outputs "surfaces")
+        fe-cc/ ...              one ``phantomgen run`` folder per acquisition
+    patients/patient-0017.failed.json   the error of a patient that failed every retry
+
+A patient is built in a temporary sibling (``.patient-0017.tmp-HOST-PID-RAND``) and renamed
+into place, so a killed worker or client leaves no half patient that looks complete, and
+``--resume`` redoes exactly the patients without a complete folder.  Per-patient seeds are
+spawned from the cohort seed (``SeedSequence(seed, spawn_key=(index,))``): a patient does
+not depend on the cohort size, the order of the tasks or the machine it ran on.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import os
+import shutil
+import socket
+import statistics
+import time
+import uuid
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from phantomgen.core.atomic import atomic_write_bytes, atomic_write_json, json_dumps, output_lock
+from phantomgen.core.errors import PhantomgenError
+from phantomgen.core.version import __version__
+from phantomgen.population.spec import (
+    THICKNESS_CLIP_MM,
+    YAFFE_THICKNESS_MEAN_SD_MM,
+    CohortSpec,
+    spec_to_dict,
+)
+
+COHORT_RECORD = "cohort.json"
+MANIFEST = "manifest.csv"
+PATIENTS = "patients"
+#: Keys of the records that hold wall-clock times (moved to ``timings.json``).
+WALL_CLOCK_KEYS = ("timings", "wall_time_s")
+
+
+class CohortError(PhantomgenError):
+    """A cohort folder or request that cannot be used (another spec, an index out of range)."""
+
+
+# --------------------------------------------------------------------------- seeds
+
+
+def patient_seeds(cohort_seed: int, index: int) -> dict:
+    """The seeds of patient ``index``: subject (size, density, shape, texture) and image noise.
+
+    Spawned from the cohort seed with ``spawn_key=(index,)``, so they depend on nothing else.
+    """
+    state = np.random.SeedSequence(cohort_seed, spawn_key=(index,)).generate_state(2, np.uint32)
+    return {"subject_seed": int(state[0]), "image_seed": int(state[1])}
+
+
+def patient_name(index: int) -> str:
+    return f"patient-{index:04d}"
+
+
+# --------------------------------------------------------------------------- one patient
+
+
+def thickness_for(spec: CohortSpec, draw: dict) -> tuple[float | None, float | None]:
+    """(thickness mm, force N) of a patient under the spec's thickness rule."""
+    comp = spec.compression
+    if comp.thickness == "force":
+        return None, comp.force_n
+    if comp.thickness == "fixed":
+        return comp.thickness_mm, None
+    if comp.thickness == "density_class":
+        return comp.density_class_mm[draw["birads"]], None
+    mean, sd = YAFFE_THICKNESS_MEAN_SD_MM
+    q = min(max(draw["volume_quantile"], 1e-6), 1 - 1e-6)
+    t = mean + sd * statistics.NormalDist().inv_cdf(q)
+    return float(np.clip(t, *THICKNESS_CLIP_MM)), None
+
+
+def split_wall_clock(doc):
+    """(doc without the :data:`WALL_CLOCK_KEYS` entries, those entries) of a JSON record."""
+    if isinstance(doc, dict):
+        kept, moved = {}, {}
+        for k, v in doc.items():
+            if k in WALL_CLOCK_KEYS:
+                moved[k] = v
+                continue
+            kept[k], sub = split_wall_clock(v)
+            if sub:
+                moved[k] = sub
+        return kept, moved
+    if isinstance(doc, list):
+        pairs = [split_wall_clock(v) for v in doc]
+        moved = {str(i): m for i, (_, m) in enumerate(pairs) if m}
+        return [p for p, _ in pairs], moved
+    return doc, {}
+
+
+def _move_wall_clock(folder: Path) -> dict:
+    """Strip wall-clock entries from every JSON record under ``folder``; return them."""
+    moved = {}
+    for path in sorted(folder.rglob("*.json")):
+        doc = json.loads(path.read_text(encoding="utf-8"))
+        kept, sub = split_wall_clock(doc)
+        if sub:
+            atomic_write_json(path, kept)
+            moved[str(path.relative_to(folder))] = sub
+    return moved
+
+
+def _prune(folder: Path, keep: Sequence[str]) -> None:
+    """Remove from one acquisition folder the outputs the spec does not keep."""
+    drops = {
+        "surfaces": ["subject", "compressed/*.ply", "compressed/phantom.json"],
+        "tet_mesh": ["compressed/fe_mesh.vtu"],
+        "path_lengths": ["projections"],
+        "dicom": ["images/*.dcm"],
+        "tiff": ["images/*.tif"],
+        "png": ["images/*.png"],
+    }
+    for kind, patterns in drops.items():
+        if kind in keep:
+            continue
+        for pattern in patterns:
+            for p in folder.glob(pattern):
+                shutil.rmtree(p) if p.is_dir() else p.unlink()
+
+
+def _thumbnail(dm_png: Path, out: Path, height: int = 256) -> None:
+    from PIL import Image
+
+    with Image.open(dm_png) as im:
+        im = im.convert("L")
+        w = max(1, round(im.width * height / im.height))
+        small = im.resize((w, height), Image.Resampling.LANCZOS)
+    buf = io.BytesIO()
+    small.save(buf, format="PNG", optimize=False)
+    atomic_write_bytes(out, buf.getvalue())
+
+
+def _dm_beta(images: Path) -> dict:
+    """β and FD of the DM (the seed's realism figure); an image it cannot analyse says why."""
+    from phantomgen.analysis.realism import analyze_file
+
+    try:
+        res = analyze_file(images / "dm_for_processing.dcm")
+    except PhantomgenError as exc:
+        return {"beta": None, "fd": None, "beta_error": str(exc)}
+    return {"beta": res["beta"], "fd": res["fd"], "beta_error": None}
+
+
+def _subject_figures(phantom) -> dict:
+    from phantomgen.core.phantom import glandular_fraction
+
+    figures = {"volume_ml": phantom.outer.volume_mm3 / 1e3 if phantom.surfaces else None}
+    if phantom.label_volume is not None:
+        figures["glandular_fraction"] = glandular_fraction(phantom.label_volume.labels)
+    return figures
+
+
+def run_patient(spec: CohortSpec, index: int, out_dir: str, subjects) -> dict:
+    """Make one patient into ``out_dir/patients/patient-NNNN`` (the dask task).
+
+    Idempotent: a patient whose folder is complete is not made again (a task rescheduled
+    after its first attempt finished returns that attempt's result).
+
+    Parameters
+    ----------
+    spec : CohortSpec
+    index : int
+    out_dir : str
+        The cohort folder (shared by the workers: a local disk or a network file system).
+    subjects : object
+        ``draw(seed) -> dict`` and ``make(draw) -> SurfacePhantom`` (the CLI passes
+        ``templates.cohort.CohortSubjects``).
+
+    Returns
+    -------
+    dict
+        ``patient.json``'s content plus ``"timings"`` (``timings.json``'s).
+    """
+    from threadpoolctl import threadpool_limits
+
+    from phantomgen.pipeline.run import RunConfig, run
+    from phantomgen.xray.systems import load_system
+
+    root = Path(out_dir) / PATIENTS
+    final = root / patient_name(index)
+    if (final / "patient.json").is_file():
+        return _read_patient(final)
+    root.mkdir(parents=True, exist_ok=True)
+    tag = f"{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+    tmp = root / f".{final.name}.tmp-{tag}"
+    tmp.mkdir()
+    try:
+        seeds = patient_seeds(spec.cohort.seed, index)
+        timings: dict = {}
+        with threadpool_limits(spec.execution.threads_per_patient):
+            t0 = time.perf_counter()
+            draw = subjects.draw(seeds["subject_seed"])
+            phantom = subjects.make(draw)
+            timings["subject_s"] = time.perf_counter() - t0
+            thickness, force = thickness_for(spec, draw)
+            acquisitions = {}
+            for model, view, system in spec.combos():
+                name = spec.combo_name(model, view, system)
+                config = RunConfig(
+                    compression=model,
+                    thickness_mm=thickness,
+                    force_n=force,
+                    view=view,
+                    imaging=load_system(system),
+                    dbt="dbt" in spec.imaging.modes,
+                    dbt_binning=spec.imaging.dbt_binning,
+                    image_seed=seeds["image_seed"],
+                    aec_detector_kerma_ugy=spec.imaging.aec_detector_kerma_ugy,
+                    dbt_dose_factor=spec.imaging.dbt_dose_factor,
+                    fe=_fe_options(spec) if model == "fe" else None,
+                )
+                doc = run(tmp / name, subject=lambda: phantom, subject_record=draw, config=config)
+                timings[name] = doc["timings"]
+                acquisitions[name] = _acquisition_figures(doc)
+                if spec.outputs.beta:
+                    t0 = time.perf_counter()
+                    acquisitions[name].update(_dm_beta(tmp / name / "images"))
+                    timings[name]["beta_s"] = time.perf_counter() - t0
+        first = spec.combo_name(*spec.combos()[0])
+        _thumbnail(tmp / first / "images" / "dm.png", tmp / "thumbnail.png")
+        # one subject folder per patient: every acquisition made the same one
+        if "surfaces" in spec.outputs.keep:
+            os.replace(tmp / first / "subject", tmp / "subject")
+        for name in acquisitions:
+            _prune(tmp / name, spec.outputs.keep)
+        records = _move_wall_clock(tmp)
+        patient = {
+            "id": final.name,
+            "index": index,
+            "cohort_seed": spec.cohort.seed,
+            **seeds,
+            "status": "ok",
+            "subject": {**draw, "measured": _subject_figures(phantom)},
+            "thickness_rule": spec.compression.thickness,
+            "acquisitions": acquisitions,
+            "software": {"phantomgen": __version__},
+        }
+        atomic_write_json(tmp / "patient.json", patient)
+        atomic_write_json(tmp / "timings.json", {"stages": timings, "records": records})
+        os.chmod(tmp, 0o755)
+        try:
+            os.rename(tmp, final)
+        except OSError:  # another attempt finished first: its folder is the same patient
+            if not (final / "patient.json").is_file():
+                raise
+            shutil.rmtree(tmp, ignore_errors=True)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    (root / f"{final.name}.failed.json").unlink(missing_ok=True)
+    return _read_patient(final)
+
+
+def _fe_options(spec: CohortSpec):
+    from phantomgen.compress.fe import FEOptions
+    from phantomgen.compress.simple import MIN_THICKNESS_MM
+
+    return FEOptions(thickness_mm=MIN_THICKNESS_MM, target_tets=spec.compression.target_tets)
+
+
+def _acquisition_figures(doc: dict) -> dict:
+    comp, dm = doc["compression"], doc["images"]["dm"]
+    out = {
+        "thickness_mm": comp.get("thickness_reached_mm"),
+        "compression_ratio": comp.get("compression_ratio"),
+        "force_n": comp.get("plate_force_N"),
+        "dm_mas": dm.get("total_mas"),
+        "entrance_air_kerma_mgy": dm.get("entrance_air_kerma_mgy"),
+        "mgd_mgy": dm.get("mean_glandular_dose_mgy"),
+        "kvp": dm.get("kvp"),
+    }
+    if "dbt" in doc["images"]:
+        out["dbt_mgd_mgy"] = doc["images"]["dbt"].get("mean_glandular_dose_mgy")
+    return out
+
+
+def _read_patient(folder: Path) -> dict:
+    patient = json.loads((folder / "patient.json").read_text(encoding="utf-8"))
+    timings_path = folder / "timings.json"
+    if timings_path.is_file():
+        patient["timings"] = json.loads(timings_path.read_text(encoding="utf-8"))["stages"]
+    return patient
+
+
+# --------------------------------------------------------------------------- manifest
+
+
+def _flat(prefix: str, doc: dict) -> dict:
+    out = {}
+    for k, v in doc.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.update(_flat(f"{key}.", v))
+        elif isinstance(v, list):
+            out[key] = " ".join(map(str, v))
+        else:
+            out[key] = v
+    return out
+
+
+def manifest_rows(spec: CohortSpec, out_dir: Path, indices: Sequence[int]) -> list[dict]:
+    """One row per patient, from the patient folders and failure records on disk."""
+    root = out_dir / PATIENTS
+    rows = []
+    for i in indices:
+        folder = root / patient_name(i)
+        failed = root / f"{patient_name(i)}.failed.json"
+        row = {"id": patient_name(i), "index": i, "cohort_seed": spec.cohort.seed}
+        row.update(patient_seeds(spec.cohort.seed, i))
+        if (folder / "patient.json").is_file():
+            p = _read_patient(folder)
+            row["status"], row["error"] = "ok", ""
+            subject = {k: v for k, v in p["subject"].items() if k != "measured"}
+            row.update(_flat("subject.", subject))
+            row.update(_flat("measured.", p["subject"].get("measured", {})))
+            row.update(_flat("", p["acquisitions"]))
+            row.update(_flat("time.", p.get("timings", {})))
+        elif failed.is_file():
+            f = json.loads(failed.read_text(encoding="utf-8"))
+            row["status"], row["error"] = "failed", f["error"]
+            row["attempts"] = f.get("attempts")
+        else:
+            row["status"], row["error"] = "pending", ""
+        rows.append(row)
+    return rows
+
+
+def write_manifest(path: Path, rows: list[dict]) -> None:
+    """``manifest.csv`` (atomic): the columns of all rows, the fixed ones first."""
+    first = ["id", "index", "status", "cohort_seed", "subject_seed", "image_seed", "error"]
+    columns = list(first)
+    for r in rows:
+        columns += [c for c in r if c not in columns]
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=columns, lineterminator="\n")
+    writer.writeheader()
+    for r in rows:
+        writer.writerow({c: _cell(r.get(c)) for c in columns})
+    atomic_write_bytes(path, buf.getvalue().encode("utf-8"))
+
+
+def _cell(v):
+    if v is None:
+        return ""
+    if isinstance(v, float):
+        return "" if not math.isfinite(v) else f"{v:.6g}"
+    return v
+
+
+# --------------------------------------------------------------------------- the cohort
+
+
+def spec_digest(spec: CohortSpec) -> str:
+    import hashlib
+
+    return hashlib.sha256(json_dumps(spec_to_dict(spec)).encode()).hexdigest()[:16]
+
+
+def _open_cohort(spec: CohortSpec, out: Path, resume: bool, only) -> None:
+    record = out / COHORT_RECORD
+    digest = spec_digest(spec)
+    if record.is_file():
+        try:
+            old = json.loads(record.read_text(encoding="utf-8"))
+        except json.JSONDecodeError:
+            old = {}
+        if old.get("digest") != digest:
+            raise CohortError(
+                f"--out {out}: holds a cohort of another spec (digest {old.get('digest')} "
+                f"against {digest}); give the same spec to continue it, or pick a new --out"
+            )
+        if not resume and only is None:
+            raise CohortError(
+                f"--out {out}: already holds this cohort; add --resume to continue it "
+                "(finished patients are kept), or pick a new --out"
+            )
+        return
+    if out.exists() and any(out.iterdir()):
+        raise CohortError(
+            f"--out {out}: exists and is not a cohort folder; pick a new or empty folder"
+        )
+    atomic_write_json(
+        record,
+        {
+            "spec": spec_to_dict(spec),
+            "digest": digest,
+            "software": {"phantomgen": __version__},
+        },
+    )
+
+
+def _remove_stale_temporaries(out: Path) -> None:
+    for p in (out / PATIENTS).glob(".patient-*.tmp-*"):
+        shutil.rmtree(p, ignore_errors=True)
+
+
+def _client(scheduler: str | None, n_workers: int | None, n_tasks: int, threads: int):
+    """A dask client: on ``scheduler``, or on a LocalCluster of processes sized to the machine."""
+    from dask.distributed import Client, LocalCluster
+
+    if scheduler:
+        try:
+            return Client(scheduler, timeout="30s"), None
+        except OSError as exc:
+            raise CohortError(
+                f"--scheduler {scheduler}: no dask scheduler answers there ({exc}); start one "
+                "with `dask scheduler` or check the address"
+            ) from None
+    cores = os.cpu_count() or 1
+    n = n_workers or max(1, min(cores // threads, n_tasks))
+    cluster = LocalCluster(
+        n_workers=n,
+        threads_per_worker=1,
+        processes=True,
+        dashboard_address=None,
+        memory_limit=0,
+    )
+    return Client(cluster), cluster
+
+
+def run_cohort(
+    spec: CohortSpec,
+    out_dir: str | Path,
+    subjects,
+    *,
+    scheduler: str | None = None,
+    n_workers: int | None = None,
+    resume: bool = False,
+    only: Sequence[int] | None = None,
+    progress: Callable[[dict], None] | None = None,
+) -> dict:
+    """Make the cohort's patients that are not complete yet, on dask.distributed.
+
+    Parameters
+    ----------
+    spec : CohortSpec
+    out_dir : path
+        The cohort folder (see the module docstring).  Must be reachable under the same
+        path from every worker.
+    subjects : object
+        The subject source (``draw``, ``make``), sent to the workers.
+    scheduler : str, optional
+        Address of a running dask scheduler (``tcp://host:8786``); default: a
+        ``LocalCluster`` of ``n_workers`` processes (default: cores / threads per patient).
+    resume : bool
+        Continue a cohort folder made by the same spec.
+    only : sequence of int, optional
+        Make just these patient indices (byte-identical to their cohort copies).
+    progress : callable(dict), optional
+        Called with ``{"done", "failed", "running", "total", "id"}`` as patients end.
+
+    Returns
+    -------
+    dict
+        ``{"total", "ok", "failed", "pending", "manifest"}``.
+    """
+    from dask.distributed import as_completed
+
+    out = Path(out_dir)
+    size = spec.cohort.size
+    indices = list(range(size)) if only is None else sorted(set(int(i) for i in only))
+    bad = [i for i in indices if not 0 <= i < size]
+    if bad:
+        raise CohortError(f"--only {bad[0]}: the cohort has patients 0-{size - 1}")
+    out.mkdir(parents=True, exist_ok=True)
+    with output_lock(out):
+        _open_cohort(spec, out, resume, only)
+        (out / PATIENTS).mkdir(exist_ok=True)
+        _remove_stale_temporaries(out)
+        todo = [
+            i for i in indices if not (out / PATIENTS / patient_name(i) / "patient.json").is_file()
+        ]
+        all_indices = list(range(size))
+        write_manifest(out / MANIFEST, manifest_rows(spec, out, all_indices))
+        state = {"done": len(indices) - len(todo), "failed": 0, "total": len(indices)}
+        if todo:
+            client, cluster = _client(
+                scheduler, n_workers, len(todo), spec.execution.threads_per_patient
+            )
+            digest = spec_digest(spec)
+            try:
+                futures = {
+                    client.submit(
+                        run_patient,
+                        spec,
+                        i,
+                        str(out.resolve()),
+                        subjects,
+                        key=f"phantomgen-{digest}-{patient_name(i)}",
+                        retries=spec.execution.retries,
+                        pure=False,
+                    ): i
+                    for i in todo
+                }
+                for future in as_completed(futures):
+                    i = futures[future]
+                    if future.status == "finished":
+                        state["done"] += 1
+                    else:
+                        state["failed"] += 1
+                        exc = future.exception()
+                        atomic_write_json(
+                            out / PATIENTS / f"{patient_name(i)}.failed.json",
+                            {
+                                "id": patient_name(i),
+                                "error": f"{type(exc).__name__}: {exc}",
+                                "attempts": spec.execution.retries + 1,
+                            },
+                        )
+                    write_manifest(out / MANIFEST, manifest_rows(spec, out, all_indices))
+                    if progress is not None:
+                        left = state["total"] - state["done"] - state["failed"]
+                        running = min(sum(client.nthreads().values()), left)
+                        progress({**state, "running": running, "id": patient_name(i)})
+            finally:
+                client.close()
+                if cluster is not None:
+                    cluster.close()
+        _remove_stale_temporaries(out)
+        rows = manifest_rows(spec, out, all_indices)
+        write_manifest(out / MANIFEST, rows)
+        from phantomgen.population.report import write_report
+
+        write_report(out, spec, rows)
+    status = [r["status"] for r in rows if r["index"] in set(indices)]
+    return {
+        "total": len(indices),
+        "ok": status.count("ok"),
+        "failed": status.count("failed"),
+        "pending": status.count("pending"),
+        "manifest": str(out / MANIFEST),
+    }

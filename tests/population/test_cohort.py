@@ -1,0 +1,114 @@
+"""Cohort runner: seeds, thickness rules, records without wall times, folder checks."""
+
+import json
+import math
+from dataclasses import asdict
+
+import numpy as np
+import pytest
+
+from phantomgen.population.cohort import (
+    CohortError,
+    patient_seeds,
+    run_cohort,
+    split_wall_clock,
+    thickness_for,
+)
+from phantomgen.population.spec import parse_spec
+from templates.cohort import CohortSubjects
+
+MINIMAL = "[cohort]\nsize = 3\nseed = 11\n"
+
+
+def test_patient_seeds_depend_on_cohort_seed_and_index_only():
+    a = patient_seeds(5, 17)
+    assert a == patient_seeds(5, 17)  # no hidden state
+    # the same as the 18th child of SeedSequence(5).spawn(n), whatever n is
+    child = np.random.SeedSequence(5).spawn(40)[17]
+    assert a == dict(
+        zip(["subject_seed", "image_seed"], map(int, child.generate_state(2)), strict=True)
+    )
+    seeds = {tuple(patient_seeds(5, i).values()) for i in range(200)}
+    assert len(seeds) == 200
+    assert patient_seeds(6, 17) != a
+
+
+def _draw(birads="b", q=0.5):
+    return {"birads": birads, "volume_quantile": q}
+
+
+def test_thickness_rules():
+    victre = parse_spec(MINIMAL)
+    assert [thickness_for(victre, _draw(c))[0] for c in "abcd"] == [60.0, 55.0, 45.0, 35.0]
+    yaffe = parse_spec(MINIMAL + "[compression]\nthickness = 'yaffe'\n")
+    assert thickness_for(yaffe, _draw(q=0.5)) == (pytest.approx(59.0), None)
+    # one standard deviation above the median volume: 59 + 16 mm
+    assert thickness_for(yaffe, _draw(q=0.5 * math.erfc(-1 / math.sqrt(2))))[0] == (
+        pytest.approx(75.0)
+    )
+    assert thickness_for(yaffe, _draw(q=1e-9))[0] == 20.0  # clipped to clinical thicknesses
+    assert thickness_for(yaffe, _draw(q=1 - 1e-12))[0] == 90.0
+    fixed = parse_spec(MINIMAL + "[compression]\nthickness = 'fixed'\nthickness_mm = 42\n")
+    assert thickness_for(fixed, _draw()) == (42.0, None)
+    force = parse_spec(MINIMAL + "[compression]\nthickness = 'force'\nforce_n = 90\n")
+    assert thickness_for(force, _draw()) == (None, 90.0)
+
+
+def test_split_wall_clock_moves_every_timing_and_keeps_the_rest():
+    doc = {
+        "a": 1,
+        "timings": {"x_s": 2.0},
+        "fe": {"wall_time_s": 3.0, "force": 40.0, "steps": [{"timings": 1}, {"n": 2}]},
+    }
+    kept, moved = split_wall_clock(doc)
+    assert kept == {"a": 1, "fe": {"force": 40.0, "steps": [{}, {"n": 2}]}}
+    assert moved == {
+        "timings": {"x_s": 2.0},
+        "fe": {"wall_time_s": 3.0, "steps": {"0": {"timings": 1}}},
+    }
+
+
+def test_subject_draws_are_seeded_and_respect_the_spec():
+    subjects = CohortSubjects(generator="synthetic", volume_ml=(300.0, 900.0))
+    a = subjects.draw(123)
+    assert a == subjects.draw(123)
+    draws = [subjects.draw(s) for s in range(300)]
+    v = np.array([d["volume_ml"] for d in draws])
+    assert v.min() >= 300.0 and v.max() <= 900.0
+    assert all(0.0 < d["volume_quantile"] < 1.0 for d in draws)
+    dense = CohortSubjects(size_density="birads", birads_mix={"d": 1.0})
+    assert {dense.draw(s)["birads"] for s in range(50)} == {"d"}
+    mix = CohortSubjects(size_density="birads", birads_mix={"a": 1.0, "c": 3.0})
+    classes = [mix.draw(s)["birads"] for s in range(400)]
+    assert set(classes) == {"a", "c"}
+    assert 0.68 < classes.count("c") / 400 < 0.82  # 3 : 1
+
+
+def test_cohort_folder_checks(tmp_path):
+    spec = parse_spec(MINIMAL)
+    subjects = CohortSubjects(**asdict(spec.subject))
+    with pytest.raises(CohortError, match="--only 3: the cohort has patients 0-2"):
+        run_cohort(spec, tmp_path / "a", subjects, only=[3])
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "notes.txt").write_text("mine")
+    with pytest.raises(CohortError, match="not a cohort folder"):
+        run_cohort(spec, other, subjects)
+    # a folder holding this cohort: refused without --resume, and refused for another spec
+    from phantomgen.population.cohort import COHORT_RECORD, spec_digest
+
+    done = tmp_path / "done"
+    done.mkdir()
+    (done / COHORT_RECORD).write_text(json.dumps({"digest": spec_digest(spec)}))
+    with pytest.raises(CohortError, match="add --resume"):
+        run_cohort(spec, done, subjects)
+    with pytest.raises(CohortError, match="another spec"):
+        run_cohort(parse_spec("[cohort]\nsize = 3\nseed = 12\n"), done, subjects, resume=True)
+
+
+def test_a_birads_class_outside_the_glandular_range_is_refused():
+    from templates.sampling import SamplingError
+
+    with pytest.raises(SamplingError, match="class 'a'.*glandular_fraction = \\[0.05, 0.6\\]"):
+        CohortSubjects(size_density="birads", glandular_fraction=(0.05, 0.6))
+    CohortSubjects(size_density="birads", glandular_fraction=(0.05, 0.6), birads_mix={"b": 1.0})

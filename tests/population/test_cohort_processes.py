@@ -1,0 +1,214 @@
+"""A cohort survives a lost dask worker and a SIGKILL of the whole run, with identical files.
+
+Real processes: ``phantomgen population`` as a subprocess, a ``dask scheduler`` and two
+``dask worker`` processes on loopback.  Every patient folder is compared byte for byte with
+a plain local run of the same spec (``timings.json``, the one file of wall-clock times, is
+left out of the comparison; the manifest is compared without its ``time.`` columns).
+"""
+
+import csv
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+pytestmark = pytest.mark.slow
+
+SPEC = """
+[cohort]
+size = 4
+seed = 7
+name = "tiny"
+
+[subject]
+generator = "synthetic"
+volume_ml = [150.0, 260.0]
+voxel_mm = 1.5
+
+[compression]
+models = ["simple"]
+thickness = "fixed"
+thickness_mm = 40.0
+
+[imaging]
+modes = ["dm"]
+
+[outputs]
+keep = ["png"]
+beta = false
+"""
+
+
+def _cli(*args, **kwargs):
+    return subprocess.Popen(
+        [sys.executable, "-m", "cli", "population", *map(str, args)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        **kwargs,
+    )
+
+
+def _finish(proc, timeout=400) -> str:
+    out, _ = proc.communicate(timeout=timeout)
+    assert proc.returncode == 0, out[-3000:]
+    return out
+
+
+def _files(folder: Path) -> dict[str, bytes]:
+    """Every file of the cohort's patients, except the wall-clock record."""
+    return {
+        str(p.relative_to(folder)): p.read_bytes()
+        for p in sorted((folder / "patients").rglob("*"))
+        if p.is_file() and p.name != "timings.json"
+    }
+
+
+def _manifest(folder: Path) -> list[dict]:
+    with open(folder / "manifest.csv", newline="") as fh:
+        return [
+            {k: v for k, v in row.items() if not k.startswith("time.")}
+            for row in csv.DictReader(fh)
+        ]
+
+
+def _complete_patients(folder: Path) -> list[str]:
+    return sorted(p.parent.name for p in (folder / "patients").glob("patient-*/patient.json"))
+
+
+def _wait_for(predicate, timeout=300, what="condition"):
+    t0 = time.monotonic()
+    while not predicate():
+        if time.monotonic() - t0 > timeout:
+            raise AssertionError(f"timed out waiting for {what}")
+        time.sleep(0.2)
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    root = tmp_path_factory.mktemp("cohort")
+    spec = root / "spec.toml"
+    spec.write_text(SPEC)
+    _finish(_cli(spec, "--out", root / "local", "--workers", "2"))
+    return spec, root / "local"
+
+
+def _assert_same_cohort(got: Path, reference: Path):
+    assert _complete_patients(got) == [f"patient-{i:04d}" for i in range(4)]
+    # no temporary folder or failure record is left, and each patient exists once
+    assert sorted(p.name for p in (got / "patients").iterdir()) == _complete_patients(got)
+    ref = _files(reference)
+    new = _files(got)
+    assert sorted(new) == sorted(ref)
+    different = [k for k in ref if ref[k] != new[k]]
+    assert not different, different
+    rows = _manifest(got)
+    assert [r["id"] for r in rows] == [f"patient-{i:04d}" for i in range(4)]
+    assert {r["status"] for r in rows} == {"ok"}
+    assert rows == _manifest(reference)
+
+
+def test_local_cohort_and_only(reference, tmp_path):
+    spec, local = reference
+    rows = _manifest(local)
+    assert len(rows) == 4 and {r["status"] for r in rows} == {"ok"}
+    assert len({r["subject_seed"] for r in rows}) == 4
+    assert (local / "report.html").stat().st_size > 10_000
+    # --only 2 into a new folder makes patient 2 alone, identical to its cohort copy
+    _finish(_cli(spec, "--out", tmp_path / "only", "--only", "2", "--workers", "1"))
+    assert _complete_patients(tmp_path / "only") == ["patient-0002"]
+    single = _files(tmp_path / "only")
+    assert single and all(single[k] == _files(local)[k] for k in single)
+    # the same folder again without --resume is refused; with it, nothing is redone
+    again = _cli(spec, "--out", local)
+    out, _ = again.communicate(timeout=120)
+    assert again.returncode == 2 and "add --resume" in out
+    before = (local / "patients" / "patient-0001" / "patient.json").stat().st_mtime_ns
+    _finish(_cli(spec, "--out", local, "--resume"))
+    assert (local / "patients" / "patient-0001" / "patient.json").stat().st_mtime_ns == before
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _dask(*args):
+    return subprocess.Popen(
+        [sys.executable, "-m", *args],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
+
+
+def test_a_killed_worker_loses_no_patient(reference, tmp_path):
+    spec, local = reference
+    port = _free_port()
+    address = f"tcp://127.0.0.1:{port}"
+    scheduler = _dask(
+        "distributed.cli.dask_scheduler",
+        "--host",
+        "127.0.0.1",
+        "--port",
+        str(port),
+        "--no-dashboard",
+    )
+    workers = [
+        _dask(
+            "distributed.cli.dask_worker",
+            address,
+            "--nthreads",
+            "1",
+            "--no-nanny",
+            "--no-dashboard",
+            "--memory-limit",
+            "0",
+        )
+        for _ in range(2)
+    ]
+    out = tmp_path / "cluster"
+    try:
+        run = _cli(spec, "--out", out, "--scheduler", address)
+        victim = workers[0]
+        # kill the first worker while it is making a patient, after one patient is done
+        tmp_of_victim = f"-{victim.pid}-"
+
+        def victim_busy():
+            assert run.poll() is None, run.communicate()[0][-3000:]
+            busy = any(tmp_of_victim in p.name for p in (out / "patients").glob(".patient-*"))
+            return busy and len(_complete_patients(out)) >= 1
+
+        _wait_for(victim_busy, what="the first worker to be mid-patient")
+        victim.send_signal(signal.SIGKILL)
+        victim.wait(10)
+        _finish(run)
+    finally:
+        for p in [*workers, scheduler]:
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGKILL)
+            p.wait(10)
+    _assert_same_cohort(out, local)
+
+
+def test_sigkill_of_the_whole_run_then_resume(reference, tmp_path):
+    spec, local = reference
+    out = tmp_path / "killed"
+    run = _cli(spec, "--out", out, "--workers", "2", start_new_session=True)
+    _wait_for(lambda: len(_complete_patients(out)) >= 1, what="a first patient")
+    os.killpg(run.pid, signal.SIGKILL)  # the client, its scheduler and its workers
+    run.wait(10)
+    done_before = _complete_patients(out)
+    assert len(done_before) < 4  # killed mid-cohort
+    stamps = {n: (out / "patients" / n / "patient.json").stat().st_mtime_ns for n in done_before}
+    _finish(_cli(spec, "--out", out, "--resume", "--workers", "2"))
+    _assert_same_cohort(out, local)
+    # finished patients were not redone
+    for n, t in stamps.items():
+        assert (out / "patients" / n / "patient.json").stat().st_mtime_ns == t
