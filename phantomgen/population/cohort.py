@@ -93,6 +93,33 @@ def thickness_for(spec: CohortSpec, draw: dict) -> tuple[float | None, float | N
     return float(np.clip(t, *THICKNESS_CLIP_MM)), None
 
 
+#: A rule's thickness is moved into what the models support for this breast: at least
+#: ``MIN_RATIO`` of its uncompressed extent (and 20 mm) with a 1 % margin, and at most 95 %
+#: of it (every view compresses the breast by at least 5 %).
+REACHABLE_MARGIN = (1.01, 0.95)
+
+
+def reachable_thickness(phantom, view: str, thickness_mm: float) -> tuple[float, float]:
+    """(thickness to use, the breast's uncompressed extent along the paddle normal), mm.
+
+    A rule-drawn thickness (VICTRE's class thickness, Yaffe's distribution) ignores the
+    breast's own height: a large dense breast cannot reach 35 mm (below 25 % of it) and a
+    small fatty one is thinner than 60 mm.  The thickness is clipped into
+    [``max(20 mm, MIN_RATIO h) × 1.01``, ``0.95 h``]; the patient record keeps both values.
+    When that range is empty the rule's value is returned (and the compression names why).
+    """
+    from phantomgen.compress.simple import MIN_RATIO, MIN_THICKNESS_MM, paddle_frame
+
+    axis = np.asarray(paddle_frame(view).axis)
+    za = phantom.outer.vertices @ axis
+    height = float(za.max() - za.min())
+    lo = max(MIN_THICKNESS_MM, MIN_RATIO * height) * REACHABLE_MARGIN[0]
+    hi = REACHABLE_MARGIN[1] * height
+    if lo > hi:
+        return thickness_mm, height
+    return float(np.clip(thickness_mm, lo, hi)), height
+
+
 def split_wall_clock(doc):
     """(doc without the :data:`WALL_CLOCK_KEYS` entries, those entries) of a JSON record."""
     if isinstance(doc, dict):
@@ -159,7 +186,7 @@ def _dm_beta(images: Path) -> dict:
     from phantomgen.analysis.realism import analyze_file
 
     try:
-        res = analyze_file(images / "dm_for_processing.dcm")
+        res = analyze_file(images / "dm_for_presentation.dcm")  # as benchmarks/run.py
     except PhantomgenError as exc:
         return {"beta": None, "fd": None, "beta_error": str(exc)}
     return {"beta": res["beta"], "fd": res["fd"], "beta_error": None}
@@ -216,10 +243,13 @@ def run_patient(spec: CohortSpec, index: int, out_dir: str, subjects) -> dict:
             draw = subjects.draw(seeds["subject_seed"])
             phantom = subjects.make(draw)
             timings["subject_s"] = time.perf_counter() - t0
-            thickness, force = thickness_for(spec, draw)
+            rule_thickness, force = thickness_for(spec, draw)
             acquisitions = {}
             for model, view, system in spec.combos():
                 name = spec.combo_name(model, view, system)
+                thickness, height = None, None
+                if rule_thickness is not None:
+                    thickness, height = reachable_thickness(phantom, view, rule_thickness)
                 config = RunConfig(
                     compression=model,
                     thickness_mm=thickness,
@@ -235,7 +265,11 @@ def run_patient(spec: CohortSpec, index: int, out_dir: str, subjects) -> dict:
                 )
                 doc = run(tmp / name, subject=lambda: phantom, subject_record=draw, config=config)
                 timings[name] = doc["timings"]
-                acquisitions[name] = _acquisition_figures(doc)
+                acquisitions[name] = {
+                    "rule_thickness_mm": rule_thickness,
+                    "uncompressed_height_mm": height,
+                    **_acquisition_figures(doc),
+                }
                 if spec.outputs.beta:
                     t0 = time.perf_counter()
                     acquisitions[name].update(_dm_beta(tmp / name / "images"))
@@ -268,11 +302,18 @@ def run_patient(spec: CohortSpec, index: int, out_dir: str, subjects) -> dict:
             if not (final / "patient.json").is_file():
                 raise
             shutil.rmtree(tmp, ignore_errors=True)
+    except PhantomgenError as exc:  # a named problem with this patient: the same on a retry
+        shutil.rmtree(tmp, ignore_errors=True)
+        return {"id": final.name, "index": index, "status": "failed", "error": _describe(exc)}
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     (root / f"{final.name}.failed.json").unlink(missing_ok=True)
     return _read_patient(final)
+
+
+def _describe(exc: BaseException) -> str:
+    return f"{type(exc).__name__}: {exc}"
 
 
 def _fe_options(spec: CohortSpec):
@@ -519,17 +560,18 @@ def run_cohort(
                 for future in as_completed(futures):
                     i = futures[future]
                     if future.status == "finished":
+                        result = future.result()
+                        error, attempts = result.get("error"), 1
+                    else:  # raised on every retry (or its workers were lost)
+                        error = _describe(future.exception())
+                        attempts = spec.execution.retries + 1
+                    if error is None:
                         state["done"] += 1
                     else:
                         state["failed"] += 1
-                        exc = future.exception()
                         atomic_write_json(
                             out / PATIENTS / f"{patient_name(i)}.failed.json",
-                            {
-                                "id": patient_name(i),
-                                "error": f"{type(exc).__name__}: {exc}",
-                                "attempts": spec.execution.retries + 1,
-                            },
+                            {"id": patient_name(i), "error": error, "attempts": attempts},
                         )
                     write_manifest(out / MANIFEST, manifest_rows(spec, out, all_indices))
                     if progress is not None:

@@ -112,3 +112,36 @@ def test_a_birads_class_outside_the_glandular_range_is_refused():
     with pytest.raises(SamplingError, match="class 'a'.*glandular_fraction = \\[0.05, 0.6\\]"):
         CohortSubjects(size_density="birads", glandular_fraction=(0.05, 0.6))
     CohortSubjects(size_density="birads", glandular_fraction=(0.05, 0.6), birads_mix={"b": 1.0})
+
+
+def test_reachable_thickness_clips_a_rule_into_what_the_breast_allows(nested_phantom):
+    from phantomgen.population.cohort import reachable_thickness
+
+    # the outer ellipsoid is 80 mm tall along the CC paddle normal (z)
+    assert reachable_thickness(nested_phantom, "cc", 35.0) == (35.0, pytest.approx(80.0, 1e-3))
+    assert reachable_thickness(nested_phantom, "cc", 90.0)[0] == pytest.approx(0.95 * 80.0, 1e-3)
+    assert reachable_thickness(nested_phantom, "cc", 10.0)[0] == pytest.approx(20.2)
+
+
+class _FailingSubjects:
+    def draw(self, seed):
+        return {"seed": seed, "birads": "b", "volume_quantile": 0.5}
+
+    def make(self, draw):
+        from phantomgen.core.errors import PhantomgenError
+
+        raise PhantomgenError("no such breast")
+
+
+def test_a_named_error_is_a_failed_patient_not_a_crash(tmp_path):
+    from phantomgen.population.cohort import PATIENTS, run_patient
+
+    spec = parse_spec(MINIMAL)
+    got = run_patient(spec, 1, str(tmp_path), _FailingSubjects())
+    assert got == {
+        "id": "patient-0001",
+        "index": 1,
+        "status": "failed",
+        "error": "PhantomgenError: no such breast",
+    }
+    assert list((tmp_path / PATIENTS).iterdir()) == []  # its temporary folder is gone
