@@ -343,10 +343,14 @@ def cmd_population(args) -> int:
                 f"--only wants patient indices like 17 or 3,5,8, got {args.only!r}"
             ) from None
     subjects = CohortSubjects(**asdict(spec.subject))
-    bar = tqdm(total=spec.cohort.size if only is None else len(only), desc="patients",
-               unit="patient")
+    bars: list = []  # opened by the first report, after the spec and folder are accepted
 
     def report(state: dict) -> None:
+        if not bars:
+            bars.append(
+                tqdm(total=state["total"], initial=state["done"], desc="patients", unit="patient")
+            )
+        bar = bars[0]
         bar.n = state["done"] + state["failed"]
         bar.set_postfix_str(
             f"done {state['done']}, failed {state['failed']}, running {state['running']}",
@@ -366,11 +370,15 @@ def cmd_population(args) -> int:
             progress=report,
         )
     except KeyboardInterrupt:
-        bar.close()
-        print(f"interrupted; finished patients are kept: continue with "
-              f"phantomgen population {args.spec} --out {args.out} --resume", file=sys.stderr)
+        print(
+            f"interrupted; finished patients are kept: continue with "
+            f"phantomgen population {args.spec} --out {args.out} --resume",
+            file=sys.stderr,
+        )
         return 130
-    bar.close()
+    finally:
+        for bar in bars:
+            bar.close()
     print(
         f"wrote {summary['manifest']}: {summary['ok']} of {summary['total']} patients ok, "
         f"{summary['failed']} failed, {summary['pending']} pending; report "

@@ -51,6 +51,8 @@ from phantomgen.population.spec import (
 COHORT_RECORD = "cohort.json"
 MANIFEST = "manifest.csv"
 PATIENTS = "patients"
+#: Seconds between two rewrites of ``manifest.csv`` while patients finish (and at the end).
+MANIFEST_INTERVAL_S = 5.0
 #: Keys of the records that hold wall-clock times (moved to ``timings.json``).
 WALL_CLOCK_KEYS = ("timings", "wall_time_s")
 
@@ -363,6 +365,26 @@ def _flat(prefix: str, doc: dict) -> dict:
     return out
 
 
+def manifest_row(spec: CohortSpec, index: int, patient=None, failure=None) -> dict:
+    """The manifest row of one patient: ok (``patient.json`` + timings), failed (its
+    failure record) or pending (neither)."""
+    row = {"id": patient_name(index), "index": index, "cohort_seed": spec.cohort.seed}
+    row.update(patient_seeds(spec.cohort.seed, index))
+    if patient is not None:
+        row["status"], row["error"] = "ok", ""
+        subject = {k: v for k, v in patient["subject"].items() if k != "measured"}
+        row.update(_flat("subject.", subject))
+        row.update(_flat("measured.", patient["subject"].get("measured", {})))
+        row.update(_flat("", patient["acquisitions"]))
+        row.update(_flat("time.", patient.get("timings", {})))
+    elif failure is not None:
+        row["status"], row["error"] = "failed", failure["error"]
+        row["attempts"] = failure.get("attempts")
+    else:
+        row["status"], row["error"] = "pending", ""
+    return row
+
+
 def manifest_rows(spec: CohortSpec, out_dir: Path, indices: Sequence[int]) -> list[dict]:
     """One row per patient, from the patient folders and failure records on disk."""
     root = out_dir / PATIENTS
@@ -370,23 +392,12 @@ def manifest_rows(spec: CohortSpec, out_dir: Path, indices: Sequence[int]) -> li
     for i in indices:
         folder = root / patient_name(i)
         failed = root / f"{patient_name(i)}.failed.json"
-        row = {"id": patient_name(i), "index": i, "cohort_seed": spec.cohort.seed}
-        row.update(patient_seeds(spec.cohort.seed, i))
         if (folder / "patient.json").is_file():
-            p = _read_patient(folder)
-            row["status"], row["error"] = "ok", ""
-            subject = {k: v for k, v in p["subject"].items() if k != "measured"}
-            row.update(_flat("subject.", subject))
-            row.update(_flat("measured.", p["subject"].get("measured", {})))
-            row.update(_flat("", p["acquisitions"]))
-            row.update(_flat("time.", p.get("timings", {})))
+            rows.append(manifest_row(spec, i, patient=_read_patient(folder)))
         elif failed.is_file():
-            f = json.loads(failed.read_text(encoding="utf-8"))
-            row["status"], row["error"] = "failed", f["error"]
-            row["attempts"] = f.get("attempts")
+            rows.append(manifest_row(spec, i, failure=json.loads(failed.read_text("utf-8"))))
         else:
-            row["status"], row["error"] = "pending", ""
-        rows.append(row)
+            rows.append(manifest_row(spec, i))
     return rows
 
 
@@ -536,7 +547,8 @@ def run_cohort(
             i for i in indices if not (out / PATIENTS / patient_name(i) / "patient.json").is_file()
         ]
         all_indices = list(range(size))
-        write_manifest(out / MANIFEST, manifest_rows(spec, out, all_indices))
+        rows = manifest_rows(spec, out, all_indices)
+        write_manifest(out / MANIFEST, rows)
         state = {"done": len(indices) - len(todo), "failed": 0, "total": len(indices)}
         if todo:
             client, cluster = _client(
@@ -557,6 +569,10 @@ def run_cohort(
                     ): i
                     for i in todo
                 }
+                if progress is not None:
+                    running = min(sum(client.nthreads().values()), len(todo))
+                    progress({**state, "running": running, "id": None})
+                written = time.monotonic()
                 for future in as_completed(futures):
                     i = futures[future]
                     if future.status == "finished":
@@ -567,13 +583,18 @@ def run_cohort(
                         attempts = spec.execution.retries + 1
                     if error is None:
                         state["done"] += 1
+                        rows[i] = manifest_row(spec, i, patient=result)
                     else:
                         state["failed"] += 1
+                        failure = {"id": patient_name(i), "error": error, "attempts": attempts}
                         atomic_write_json(
-                            out / PATIENTS / f"{patient_name(i)}.failed.json",
-                            {"id": patient_name(i), "error": error, "attempts": attempts},
+                            out / PATIENTS / f"{patient_name(i)}.failed.json", failure
                         )
-                    write_manifest(out / MANIFEST, manifest_rows(spec, out, all_indices))
+                        rows[i] = manifest_row(spec, i, failure=failure)
+                    # the rows are kept here, not re-read: a write every few seconds at most
+                    if time.monotonic() - written > MANIFEST_INTERVAL_S:
+                        write_manifest(out / MANIFEST, rows)
+                        written = time.monotonic()
                     if progress is not None:
                         left = state["total"] - state["done"] - state["failed"]
                         running = min(sum(client.nthreads().values()), left)
