@@ -5,8 +5,8 @@
 Runs ``phantomgen population``'s engine (:func:`phantomgen.population.cohort.run_cohort`,
 a LocalCluster of one process per core, one BLAS / solver thread per patient) on
 
-* ``full``: ``docs/population.toml`` (template morph, FE CC to the VICTRE thickness of the
-  density class, DM + 25-view DBT at 2× binning, β of the DM), and
+* ``full``: ``docs/population.toml`` (template morph of a jointly drawn size and density, FE CC
+  to the Yaffe thickness of its volume, DM + 25-view DBT at 2× binning, β of the DM), and
 * ``dm``: the same with ``modes = ["dm"]``,
 
 ``--patients`` each, and reports wall time, patients per hour, the per-stage split (mean

@@ -188,7 +188,7 @@ def _dm_beta(images: Path) -> dict:
     from phantomgen.analysis.realism import analyze_file
 
     try:
-        res = analyze_file(images / "dm_for_presentation.dcm")  # as benchmarks/run.py
+        res = analyze_file(images / "dm_for_processing.dcm")
     except PhantomgenError as exc:
         return {"beta": None, "fd": None, "beta_error": str(exc)}
     return {"beta": res["beta"], "fd": res["fd"], "beta_error": None}

@@ -103,7 +103,7 @@ class CompressionSection:
 
     models: tuple = ("fe",)
     views: tuple = ("cc",)
-    thickness: str = "density_class"
+    thickness: str = "yaffe"
     thickness_mm: float = 50.0
     force_n: float = 100.0
     density_class_mm: dict = field(default_factory=lambda: dict(VICTRE_THICKNESS_MM))

@@ -38,9 +38,9 @@ def _draw(birads="b", q=0.5):
 
 
 def test_thickness_rules():
-    victre = parse_spec(MINIMAL)
+    victre = parse_spec(MINIMAL + "[compression]\nthickness = 'density_class'\n")
     assert [thickness_for(victre, _draw(c))[0] for c in "abcd"] == [60.0, 55.0, 45.0, 35.0]
-    yaffe = parse_spec(MINIMAL + "[compression]\nthickness = 'yaffe'\n")
+    yaffe = parse_spec(MINIMAL)  # the default rule
     assert thickness_for(yaffe, _draw(q=0.5)) == (pytest.approx(59.0), None)
     # one standard deviation above the median volume: 59 + 16 mm
     assert thickness_for(yaffe, _draw(q=0.5 * math.erfc(-1 / math.sqrt(2))))[0] == (

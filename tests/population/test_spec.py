@@ -20,7 +20,7 @@ def test_example_spec_parses_to_the_defaults_it_documents():
     spec = load_spec(EXAMPLE)
     assert spec.cohort.size == 20 and spec.cohort.seed == 2026
     assert spec.subject.generator == "template"
-    assert spec.compression.models == ("fe",) and spec.compression.thickness == "density_class"
+    assert spec.compression.models == ("fe",) and spec.compression.thickness == "yaffe"
     assert spec.compression.density_class_mm == VICTRE_THICKNESS_MM
     assert spec.imaging.modes == ("dm", "dbt")
     # the example's values are the defaults: a minimal spec with its [cohort] gives the same
