@@ -29,8 +29,10 @@ VICTRE_THICKNESS_MM = {"a": 60.0, "b": 55.0, "c": 45.0, "d": 35.0}
 #: Med Biol 54:7151, CC views: mean 59 ± 16 mm).
 YAFFE_THICKNESS_MEAN_SD_MM = (59.0, 16.0)
 
-#: Clinical compressed thicknesses lie in this range; rule-drawn thicknesses are clipped to it.
-THICKNESS_CLIP_MM = (20.0, 90.0)
+#: Rule-drawn thicknesses are clipped to this range, mm: clinical compressed thicknesses are
+#: ~20-90 mm, and the imaging chain's scatter model (Boone et al. 2000,
+#: :func:`phantomgen.xray.detector.spr_boone2000`) is fitted for 20-80 mm.
+THICKNESS_CLIP_MM = (20.0, 80.0)
 
 OUTPUT_KINDS = ("surfaces", "tet_mesh", "path_lengths", "dicom", "tiff", "png")
 
@@ -90,7 +92,7 @@ class CompressionSection:
     thickness : {"density_class", "yaffe", "fixed", "force"}
         ``density_class``: VICTRE's thickness for the patient's BI-RADS class
         (``density_class_mm``); ``yaffe``: the breast's volume quantile mapped onto Yaffe et
-        al.'s 59 ± 16 mm (a larger breast gets a thicker compression), clipped to 20-90 mm;
+        al.'s 59 ± 16 mm (a larger breast gets a thicker compression), clipped to 20-80 mm;
         ``fixed``: ``thickness_mm`` for all; ``force``: FE to ``force_n``.
     thickness_mm : float
         The ``fixed`` thickness.

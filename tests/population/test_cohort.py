@@ -47,7 +47,7 @@ def test_thickness_rules():
         pytest.approx(75.0)
     )
     assert thickness_for(yaffe, _draw(q=1e-9))[0] == 20.0  # clipped to clinical thicknesses
-    assert thickness_for(yaffe, _draw(q=1 - 1e-12))[0] == 90.0
+    assert thickness_for(yaffe, _draw(q=1 - 1e-12))[0] == 80.0
     fixed = parse_spec(MINIMAL + "[compression]\nthickness = 'fixed'\nthickness_mm = 42\n")
     assert thickness_for(fixed, _draw()) == (42.0, None)
     force = parse_spec(MINIMAL + "[compression]\nthickness = 'force'\nforce_n = 90\n")

@@ -51,7 +51,7 @@ def test_combos_and_their_names():
         (MINIMAL + "[subject]\ngenerator = 'xcat'\n", 5, ["[subject] generator", "'template'"]),
         (MINIMAL + "[subject]\n\nvolume_ml = [900, 300]\n", 6, ["volume_ml", "low < high"]),
         (MINIMAL + "[compression]\nviews = ['cc', 'ml']\n", 5, ["views", "'ml'"]),
-        (MINIMAL + "[compression]\nthickness_mm = 5\n", 5, ["thickness_mm", "20-90"]),
+        (MINIMAL + "[compression]\nthickness_mm = 5\n", 5, ["thickness_mm", "20-80"]),
         (MINIMAL + "[imaging]\nmodes = ['dbt']\n", 5, ["modes", "must include 'dm'"]),
         (MINIMAL + "[outputs]\nkeep = ['stl']\n", 5, ["keep", "'stl'"]),
         (MINIMAL + "[execution]\nretries = -1\n", 5, ["retries", ">= 0"]),
