@@ -342,6 +342,8 @@ def cmd_population(args) -> int:
             raise UsageError(
                 f"--only wants patient indices like 17 or 3,5,8, got {args.only!r}"
             ) from None
+    if args.workers is not None and args.workers < 1:
+        raise UsageError(f"--workers must be at least 1, got {args.workers}")
     subjects = CohortSubjects(**asdict(spec.subject))
     bars: list = []  # opened by the first report, after the spec and folder are accepted
 
@@ -370,9 +372,12 @@ def cmd_population(args) -> int:
             progress=report,
         )
     except KeyboardInterrupt:
+        again = [f"phantomgen population {args.spec} --out {args.out}"]
+        for option in ("scheduler", "workers", "only"):
+            if getattr(args, option) is not None:
+                again.append(f"--{option} {getattr(args, option)}")
         print(
-            f"interrupted; finished patients are kept: continue with "
-            f"phantomgen population {args.spec} --out {args.out} --resume",
+            f"interrupted; finished patients are kept: continue with {' '.join(again)} --resume",
             file=sys.stderr,
         )
         return 130

@@ -80,6 +80,9 @@ class RunConfig:
         The AEC target (:class:`~phantomgen.xray.imaging.ExposureSettings`).
     dbt_dose_factor : float
         DBT sweep mAs over the DM AEC mAs.
+    dicom_subject_id : str or None
+        PatientID of the DICOM objects, and the source of their UIDs (default: the
+        subject's seed); a cohort gives each patient and acquisition its own.
     fe : FEOptions or None
         FE settings other than thickness, force and view (default: ``FEOptions()``'s).
     """
@@ -96,6 +99,7 @@ class RunConfig:
     image_seed: int = 0
     aec_detector_kerma_ugy: float = 250.0
     dbt_dose_factor: float = 1.0
+    dicom_subject_id: str | None = None
     fe: FEOptions | None = None
 
     def __post_init__(self):
@@ -145,6 +149,7 @@ class RunConfig:
             "image_seed": self.image_seed,
             "aec_detector_kerma_ugy": self.aec_detector_kerma_ugy,
             "dbt_dose_factor": self.dbt_dose_factor,
+            "dicom_subject_id": self.dicom_subject_id,
             "fe": asdict(self.fe_options()) if self.compression == "fe" else None,
         }
 
@@ -247,6 +252,7 @@ def run(
         "image_seed",
         "aec_detector_kerma_ugy",
         "dbt_dose_factor",
+        "dicom_subject_id",
     )
     comp_params = {k: v for k, v in params.items() if k not in imaging_keys}
     comp_digest = _digest({"subject": subject_digest, **comp_params, "v": __version__})
@@ -332,10 +338,12 @@ def run(
                     "seed": config.image_seed,
                     "aec": config.aec_detector_kerma_ugy,
                     "dbt_dose": config.dbt_dose_factor,
+                    "dicom_subject_id": config.dicom_subject_id,
                 }
             ),
             lambda k, view, files=view_files[mode]: _load_lengths(files[k], names),
             report,
+            config.dicom_subject_id or str(compressed.provenance.get("seed", "phantomgen")),
         )
     timings["images_s"] = time.perf_counter() - t0
 
@@ -394,7 +402,7 @@ def _load_lengths(path: Path, names: list[str]) -> np.ndarray:
         return np.stack([z[n] for n in names])
 
 
-def _image(folder, compressed, system, mode, exposure, stamp, lengths_of, report) -> dict:
+def _image(folder, compressed, system, mode, exposure, stamp, lengths_of, report, subject_id):
     """One mode's images and record (``images/{mode}.json``), reused when its digest matches."""
     meta_path = folder / f"{mode}.json"
     record = None
@@ -420,7 +428,7 @@ def _image(folder, compressed, system, mode, exposure, stamp, lengths_of, report
             record,
             system,
             folder,
-            subject_id=str(compressed.provenance.get("seed", "phantomgen")),
+            subject_id=subject_id,
         )
         record = {
             **record,

@@ -32,13 +32,15 @@ import shutil
 import socket
 import statistics
 import time
+import traceback
 import uuid
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 
-from phantomgen.core.atomic import atomic_write_bytes, atomic_write_json, json_dumps, output_lock
+from phantomgen.core.atomic import atomic_write_bytes, atomic_write_json, output_lock
 from phantomgen.core.errors import PhantomgenError
 from phantomgen.core.version import __version__
 from phantomgen.population.spec import (
@@ -168,7 +170,10 @@ def _prune(folder: Path, keep: Sequence[str]) -> None:
             continue
         for pattern in patterns:
             for p in folder.glob(pattern):
-                shutil.rmtree(p) if p.is_dir() else p.unlink()
+                if p.is_dir():
+                    shutil.rmtree(p)
+                else:
+                    p.unlink()
 
 
 def _thumbnail(dm_png: Path, out: Path, height: int = 256) -> None:
@@ -203,18 +208,129 @@ def _subject_figures(phantom) -> dict:
     return figures
 
 
+@contextmanager
+def _attempt_folder(root: Path, name: str) -> Iterator[Path]:
+    """A temporary sibling ``.NAME.tmp-HOST-PID-RAND`` for one attempt.
+
+    Its lease ``.NAME.tmp-HOST-PID-RAND.lease`` (a sibling file, taken first and released
+    last) holds an ``flock`` while the attempt runs; the kernel releases it however the
+    attempt ends, so a later run's clean-up removes only folders no live attempt writes.
+    """
+    import fcntl
+
+    tag = f"{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+    tmp = root / f".{name}.tmp-{tag}"
+    lease = tmp.with_name(tmp.name + ".lease")
+    fd = os.open(lease, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        tmp.mkdir()
+        yield tmp
+    finally:
+        lease.unlink(missing_ok=True)
+        os.close(fd)
+
+
+def _acquire(spec, index, model, view, system, phantom, draw, seeds, rule, force, tmp):
+    """One ``run`` folder of one acquisition; (its figures, its stage times)."""
+    from phantomgen.pipeline.run import RunConfig, run
+    from phantomgen.xray.systems import load_system
+
+    name = spec.combo_name(model, view, system)
+    thickness, height = None, None
+    if rule is not None:
+        thickness, height = reachable_thickness(phantom, view, rule)
+    config = RunConfig(
+        compression=model,
+        thickness_mm=thickness,
+        force_n=force,
+        view=view,
+        imaging=load_system(system),
+        dbt="dbt" in spec.imaging.modes,
+        dbt_binning=spec.imaging.dbt_binning,
+        image_seed=seeds["image_seed"],
+        aec_detector_kerma_ugy=spec.imaging.aec_detector_kerma_ugy,
+        dbt_dose_factor=spec.imaging.dbt_dose_factor,
+        # PatientID and UID source: distinct per cohort, patient and acquisition
+        dicom_subject_id=f"{spec_digest(spec)[:8]}-{patient_name(index)}-{name}",
+        fe=_fe_options(spec) if model == "fe" else None,
+    )
+    doc = run(tmp / name, subject=lambda: phantom, subject_record=draw, config=config)
+    figures = {"rule_thickness_mm": rule, "uncompressed_height_mm": height}
+    figures.update(_acquisition_figures(doc))
+    times = dict(doc["timings"])
+    if spec.outputs.beta:
+        t0 = time.perf_counter()
+        figures.update(_dm_beta(tmp / name / "images"))
+        times["beta_s"] = time.perf_counter() - t0
+    return figures, times
+
+
+def _make_patient(spec: CohortSpec, index: int, subjects, tmp: Path) -> tuple[dict, dict]:
+    """Make every output of one patient in ``tmp``; (patient.json content, timings)."""
+    from threadpoolctl import threadpool_limits
+
+    seeds = patient_seeds(spec.cohort.seed, index)
+    timings: dict = {}
+    acquisitions = {}
+    with threadpool_limits(spec.execution.threads_per_patient):
+        t0 = time.perf_counter()
+        draw = subjects.draw(seeds["subject_seed"])
+        phantom = subjects.make(draw)
+        timings["subject_s"] = time.perf_counter() - t0
+        rule, force = thickness_for(spec, draw)
+        for combo in spec.combos():
+            name = spec.combo_name(*combo)
+            acquisitions[name], timings[name] = _acquire(
+                spec, index, *combo, phantom, draw, seeds, rule, force, tmp
+            )
+    patient = {
+        "id": patient_name(index),
+        "index": index,
+        "cohort_seed": spec.cohort.seed,
+        **seeds,
+        "status": "ok",
+        "subject": {**draw, "measured": _subject_figures(phantom)},
+        "thickness_rule": spec.compression.thickness,
+        "acquisitions": acquisitions,
+        "software": {"phantomgen": __version__},
+    }
+    return patient, timings
+
+
+def _finish_folder(spec: CohortSpec, tmp: Path, patient: dict, timings: dict) -> None:
+    """Thumbnail, one subject folder, the outputs the spec keeps, wall times moved out of
+    the records into ``timings.json``, and ``patient.json`` last (it marks completeness)."""
+    names = list(patient["acquisitions"])
+    _thumbnail(tmp / names[0] / "images" / "dm.png", tmp / "thumbnail.png")
+    # every acquisition wrote the same subject: one copy per patient
+    if "surfaces" in spec.outputs.keep:
+        os.replace(tmp / names[0] / "subject", tmp / "subject")
+    for name in names:
+        shutil.rmtree(tmp / name / "subject", ignore_errors=True)
+        _prune(tmp / name, spec.outputs.keep)
+    records = _move_wall_clock(tmp)
+    atomic_write_json(tmp / "timings.json", {"stages": timings, "records": records})
+    atomic_write_json(tmp / "patient.json", patient)
+    os.chmod(tmp, 0o755)
+
+
 def run_patient(spec: CohortSpec, index: int, out_dir: str, subjects) -> dict:
     """Make one patient into ``out_dir/patients/patient-NNNN`` (the dask task).
 
     Idempotent: a patient whose folder is complete is not made again (a task rescheduled
-    after its first attempt finished returns that attempt's result).
+    after its first attempt finished returns that attempt's result), and of two attempts
+    that finish the first rename wins.
 
     Parameters
     ----------
     spec : CohortSpec
+        The cohort's spec.
     index : int
+        Patient index, 0 to ``spec.cohort.size - 1``.
     out_dir : str
-        The cohort folder (shared by the workers: a local disk or a network file system).
+        The cohort folder, under the same path on every worker (a local disk or a network
+        file system).
     subjects : object
         ``draw(seed) -> dict`` and ``make(draw) -> SurfacePhantom`` (the CLI passes
         ``templates.cohort.CohortSubjects``).
@@ -222,96 +338,46 @@ def run_patient(spec: CohortSpec, index: int, out_dir: str, subjects) -> dict:
     Returns
     -------
     dict
-        ``patient.json``'s content plus ``"timings"`` (``timings.json``'s).
+        ``patient.json``'s content plus ``"timings"`` (``timings.json``'s stages); for a
+        named problem with this patient (:class:`PhantomgenError`, which a retry would meet
+        again) ``{"id", "index", "status": "failed", "error"}``.  Any other exception
+        propagates (dask retries it).
     """
-    from threadpoolctl import threadpool_limits
-
-    from phantomgen.pipeline.run import RunConfig, run
-    from phantomgen.xray.systems import load_system
-
     root = Path(out_dir) / PATIENTS
     final = root / patient_name(index)
     if (final / "patient.json").is_file():
         return _read_patient(final)
+    if final.exists():
+        return _failed(
+            index,
+            CohortError(
+                f"{final} exists without patient.json (not made by this cohort, or emptied by "
+                "hand); remove it and resume"
+            ),
+        )
     root.mkdir(parents=True, exist_ok=True)
-    tag = f"{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
-    tmp = root / f".{final.name}.tmp-{tag}"
-    tmp.mkdir()
     try:
-        seeds = patient_seeds(spec.cohort.seed, index)
-        timings: dict = {}
-        with threadpool_limits(spec.execution.threads_per_patient):
-            t0 = time.perf_counter()
-            draw = subjects.draw(seeds["subject_seed"])
-            phantom = subjects.make(draw)
-            timings["subject_s"] = time.perf_counter() - t0
-            rule_thickness, force = thickness_for(spec, draw)
-            acquisitions = {}
-            for model, view, system in spec.combos():
-                name = spec.combo_name(model, view, system)
-                thickness, height = None, None
-                if rule_thickness is not None:
-                    thickness, height = reachable_thickness(phantom, view, rule_thickness)
-                config = RunConfig(
-                    compression=model,
-                    thickness_mm=thickness,
-                    force_n=force,
-                    view=view,
-                    imaging=load_system(system),
-                    dbt="dbt" in spec.imaging.modes,
-                    dbt_binning=spec.imaging.dbt_binning,
-                    image_seed=seeds["image_seed"],
-                    aec_detector_kerma_ugy=spec.imaging.aec_detector_kerma_ugy,
-                    dbt_dose_factor=spec.imaging.dbt_dose_factor,
-                    fe=_fe_options(spec) if model == "fe" else None,
-                )
-                doc = run(tmp / name, subject=lambda: phantom, subject_record=draw, config=config)
-                timings[name] = doc["timings"]
-                acquisitions[name] = {
-                    "rule_thickness_mm": rule_thickness,
-                    "uncompressed_height_mm": height,
-                    **_acquisition_figures(doc),
-                }
-                if spec.outputs.beta:
-                    t0 = time.perf_counter()
-                    acquisitions[name].update(_dm_beta(tmp / name / "images"))
-                    timings[name]["beta_s"] = time.perf_counter() - t0
-        first = spec.combo_name(*spec.combos()[0])
-        _thumbnail(tmp / first / "images" / "dm.png", tmp / "thumbnail.png")
-        # one subject folder per patient: every acquisition made the same one
-        if "surfaces" in spec.outputs.keep:
-            os.replace(tmp / first / "subject", tmp / "subject")
-        for name in acquisitions:
-            _prune(tmp / name, spec.outputs.keep)
-        records = _move_wall_clock(tmp)
-        patient = {
-            "id": final.name,
-            "index": index,
-            "cohort_seed": spec.cohort.seed,
-            **seeds,
-            "status": "ok",
-            "subject": {**draw, "measured": _subject_figures(phantom)},
-            "thickness_rule": spec.compression.thickness,
-            "acquisitions": acquisitions,
-            "software": {"phantomgen": __version__},
-        }
-        atomic_write_json(tmp / "patient.json", patient)
-        atomic_write_json(tmp / "timings.json", {"stages": timings, "records": records})
-        os.chmod(tmp, 0o755)
-        try:
-            os.rename(tmp, final)
-        except OSError:  # another attempt finished first: its folder is the same patient
-            if not (final / "patient.json").is_file():
+        with _attempt_folder(root, final.name) as tmp:
+            try:
+                patient, timings = _make_patient(spec, index, subjects, tmp)
+                _finish_folder(spec, tmp, patient, timings)
+                try:
+                    os.rename(tmp, final)
+                except OSError:  # another attempt finished first: the same patient
+                    if not (final / "patient.json").is_file():
+                        raise
+                    shutil.rmtree(tmp, ignore_errors=True)
+            except BaseException:
+                shutil.rmtree(tmp, ignore_errors=True)
                 raise
-            shutil.rmtree(tmp, ignore_errors=True)
-    except PhantomgenError as exc:  # a named problem with this patient: the same on a retry
-        shutil.rmtree(tmp, ignore_errors=True)
-        return {"id": final.name, "index": index, "status": "failed", "error": _describe(exc)}
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+    except PhantomgenError as exc:
+        return _failed(index, exc)
     (root / f"{final.name}.failed.json").unlink(missing_ok=True)
     return _read_patient(final)
+
+
+def _failed(index: int, exc: BaseException) -> dict:
+    return {"id": patient_name(index), "index": index, "status": "failed", "error": _describe(exc)}
 
 
 def _describe(exc: BaseException) -> str:
@@ -427,14 +493,34 @@ def _cell(v):
 
 
 def spec_digest(spec: CohortSpec) -> str:
+    """16 hex digits naming what the patients are made from.
+
+    The spec less what does not change a patient: the cohort's size and name (seeds do not
+    depend on the size, so a cohort can be extended) and ``[execution]``; tables in sorted
+    key order.
+    """
     import hashlib
 
-    return hashlib.sha256(json_dumps(spec_to_dict(spec)).encode()).hexdigest()[:16]
+    doc = spec_to_dict(spec)
+    doc.pop("execution")
+    doc["cohort"] = {"seed": doc["cohort"]["seed"]}
+    text = json.dumps(doc, sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
 def _open_cohort(spec: CohortSpec, out: Path, resume: bool, only) -> None:
+    """Check that ``out`` can hold this cohort (new, or the same spec and software) and
+    write ``cohort.json``.
+
+    Raises
+    ------
+    CohortError
+        A file, a folder of other files, a cohort of another spec or software version, or
+        this cohort again without ``--resume`` / ``--only``.
+    """
     record = out / COHORT_RECORD
     digest = spec_digest(spec)
+    doc = {"spec": spec_to_dict(spec), "digest": digest, "software": {"phantomgen": __version__}}
     if record.is_file():
         try:
             old = json.loads(record.read_text(encoding="utf-8"))
@@ -445,29 +531,48 @@ def _open_cohort(spec: CohortSpec, out: Path, resume: bool, only) -> None:
                 f"--out {out}: holds a cohort of another spec (digest {old.get('digest')} "
                 f"against {digest}); give the same spec to continue it, or pick a new --out"
             )
+        made_by = old.get("software", {}).get("phantomgen")
+        if made_by != __version__:
+            raise CohortError(
+                f"--out {out}: made by phantomgen {made_by}, this is {__version__}; a cohort "
+                "mixing versions is not reproducible: finish it with that version, or pick a "
+                "new --out"
+            )
         if not resume and only is None:
             raise CohortError(
                 f"--out {out}: already holds this cohort; add --resume to continue it "
                 "(finished patients are kept), or pick a new --out"
             )
+        if old.get("spec") != doc["spec"]:  # a new size, name or [execution]
+            atomic_write_json(record, doc)
         return
+    if out.exists() and not out.is_dir():
+        raise CohortError(f"--out {out}: is a file; give a folder for the cohort")
     if out.exists() and any(out.iterdir()):
         raise CohortError(
             f"--out {out}: exists and is not a cohort folder; pick a new or empty folder"
         )
-    atomic_write_json(
-        record,
-        {
-            "spec": spec_to_dict(spec),
-            "digest": digest,
-            "software": {"phantomgen": __version__},
-        },
-    )
+    atomic_write_json(record, doc)
 
 
 def _remove_stale_temporaries(out: Path) -> None:
-    for p in (out / PATIENTS).glob(".patient-*.tmp-*"):
-        shutil.rmtree(p, ignore_errors=True)
+    """Remove the temporary patient folders (and leases) that no live attempt holds."""
+    import fcntl
+
+    root = out / PATIENTS
+    for lease in root.glob(".patient-*.tmp-*.lease"):
+        fd = os.open(lease, os.O_RDWR)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            continue  # an attempt (on this or another machine) is still writing
+        finally:
+            os.close(fd)
+        shutil.rmtree(lease.with_suffix(""), ignore_errors=True)
+        lease.unlink(missing_ok=True)
+    for tmp in root.glob(".patient-*.tmp-*"):
+        if tmp.is_dir() and not tmp.with_name(tmp.name + ".lease").exists():
+            shutil.rmtree(tmp, ignore_errors=True)  # its attempt died: the lease comes first
 
 
 def _client(scheduler: str | None, n_workers: int | None, n_tasks: int, threads: int):
@@ -477,7 +582,7 @@ def _client(scheduler: str | None, n_workers: int | None, n_tasks: int, threads:
     if scheduler:
         try:
             return Client(scheduler, timeout="30s"), None
-        except OSError as exc:
+        except (OSError, ValueError, TypeError) as exc:
             raise CohortError(
                 f"--scheduler {scheduler}: no dask scheduler answers there ({exc}); start one "
                 "with `dask scheduler` or check the address"
@@ -492,6 +597,80 @@ def _client(scheduler: str | None, n_workers: int | None, n_tasks: int, threads:
         memory_limit=0,
     )
     return Client(cluster), cluster
+
+
+def _run_tasks(spec, out, subjects, todo, rows, state, scheduler, n_workers, progress) -> None:
+    """Submit one task per patient of ``todo`` and record each as it ends (``rows`` and
+    ``state`` are updated in place)."""
+    import hashlib
+
+    from dask.distributed import as_completed
+
+    client, cluster = _client(scheduler, n_workers, len(todo), spec.execution.threads_per_patient)
+    # a task key per cohort folder and patient: two runs of one spec into two folders on
+    # one scheduler (a cohort and an --only copy) must not share a task
+    where = hashlib.sha256(str(out).encode()).hexdigest()[:8]
+    futures = {}
+    try:
+        for i in todo:
+            key = f"phantomgen-{spec_digest(spec)}-{where}-{patient_name(i)}"
+            future = client.submit(
+                run_patient,
+                spec,
+                i,
+                str(out),
+                subjects,
+                key=key,
+                retries=spec.execution.retries,
+                pure=False,
+            )
+            futures[future] = i
+        running = lambda: min(  # noqa: E731
+            sum(client.nthreads().values()), state["total"] - state["done"] - state["failed"]
+        )
+        if progress is not None:
+            progress({**state, "running": running(), "id": None})
+        written = time.monotonic()
+        for future in as_completed(futures):
+            i = futures[future]
+            _record(spec, out, i, future, rows, state)
+            # rows are kept here, not re-read: the manifest is rewritten every few seconds
+            if time.monotonic() - written > MANIFEST_INTERVAL_S:
+                write_manifest(out / MANIFEST, rows)
+                written = time.monotonic()
+            if progress is not None:
+                progress({**state, "running": running(), "id": patient_name(i)})
+    except BaseException:
+        client.cancel(list(futures))  # remote workers stop making this cohort's patients
+        raise
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+
+
+def _record(spec, out, i, future, rows, state) -> None:
+    """Record one ended task: ok, failed (with its error) or, if cancelled, still pending."""
+    if future.status == "cancelled":  # the scheduler restarted or another client cancelled
+        return
+    if future.status == "finished":
+        result = future.result()
+        if result.get("error") is None:
+            state["done"] += 1
+            rows[i] = manifest_row(spec, i, patient=result)
+            return
+        failure = {"id": patient_name(i), "error": result["error"], "attempts": 1}
+    else:  # raised on every try, or its workers were lost (dask's allowed-failures)
+        exc = future.exception()
+        failure = {
+            "id": patient_name(i),
+            "error": _describe(exc),
+            "attempts": f"up to {spec.execution.retries + 1}",
+            "traceback": "".join(traceback.format_tb(future.traceback())),
+        }
+    state["failed"] += 1
+    atomic_write_json(out / PATIENTS / f"{patient_name(i)}.failed.json", failure)
+    rows[i] = manifest_row(spec, i, failure=failure)
 
 
 def run_cohort(
@@ -530,82 +709,32 @@ def run_cohort(
     dict
         ``{"total", "ok", "failed", "pending", "manifest"}``.
     """
-    from dask.distributed import as_completed
-
-    out = Path(out_dir)
+    out = Path(out_dir).absolute()  # not resolve(): the same path on every worker
     size = spec.cohort.size
     indices = list(range(size)) if only is None else sorted(set(int(i) for i in only))
     bad = [i for i in indices if not 0 <= i < size]
     if bad:
         raise CohortError(f"--only {bad[0]}: the cohort has patients 0-{size - 1}")
+    if not indices:
+        raise CohortError("--only lists no patient; give indices like 17 or 3,5,8")
+    if out.exists() and not out.is_dir():
+        raise CohortError(f"--out {out}: is a file; give a folder for the cohort")
     out.mkdir(parents=True, exist_ok=True)
     with output_lock(out):
         _open_cohort(spec, out, resume, only)
         (out / PATIENTS).mkdir(exist_ok=True)
         _remove_stale_temporaries(out)
-        todo = [
-            i for i in indices if not (out / PATIENTS / patient_name(i) / "patient.json").is_file()
-        ]
-        all_indices = list(range(size))
-        rows = manifest_rows(spec, out, all_indices)
+        rows = manifest_rows(spec, out, range(size))
         write_manifest(out / MANIFEST, rows)
+        todo = [i for i in indices if rows[i]["status"] != "ok"]
         state = {"done": len(indices) - len(todo), "failed": 0, "total": len(indices)}
         if todo:
-            client, cluster = _client(
-                scheduler, n_workers, len(todo), spec.execution.threads_per_patient
-            )
-            digest = spec_digest(spec)
             try:
-                futures = {
-                    client.submit(
-                        run_patient,
-                        spec,
-                        i,
-                        str(out.resolve()),
-                        subjects,
-                        key=f"phantomgen-{digest}-{patient_name(i)}",
-                        retries=spec.execution.retries,
-                        pure=False,
-                    ): i
-                    for i in todo
-                }
-                if progress is not None:
-                    running = min(sum(client.nthreads().values()), len(todo))
-                    progress({**state, "running": running, "id": None})
-                written = time.monotonic()
-                for future in as_completed(futures):
-                    i = futures[future]
-                    if future.status == "finished":
-                        result = future.result()
-                        error, attempts = result.get("error"), 1
-                    else:  # raised on every retry (or its workers were lost)
-                        error = _describe(future.exception())
-                        attempts = spec.execution.retries + 1
-                    if error is None:
-                        state["done"] += 1
-                        rows[i] = manifest_row(spec, i, patient=result)
-                    else:
-                        state["failed"] += 1
-                        failure = {"id": patient_name(i), "error": error, "attempts": attempts}
-                        atomic_write_json(
-                            out / PATIENTS / f"{patient_name(i)}.failed.json", failure
-                        )
-                        rows[i] = manifest_row(spec, i, failure=failure)
-                    # the rows are kept here, not re-read: a write every few seconds at most
-                    if time.monotonic() - written > MANIFEST_INTERVAL_S:
-                        write_manifest(out / MANIFEST, rows)
-                        written = time.monotonic()
-                    if progress is not None:
-                        left = state["total"] - state["done"] - state["failed"]
-                        running = min(sum(client.nthreads().values()), left)
-                        progress({**state, "running": running, "id": patient_name(i)})
-            finally:
-                client.close()
-                if cluster is not None:
-                    cluster.close()
+                _run_tasks(spec, out, subjects, todo, rows, state, scheduler, n_workers, progress)
+            finally:  # also on Ctrl-C: what finished is in the manifest
+                rows = manifest_rows(spec, out, range(size))
+                write_manifest(out / MANIFEST, rows)
         _remove_stale_temporaries(out)
-        rows = manifest_rows(spec, out, all_indices)
-        write_manifest(out / MANIFEST, rows)
         from phantomgen.population.report import write_report
 
         write_report(out, spec, rows)

@@ -464,9 +464,16 @@ def _failures(rows: Sequence[dict]) -> str:
     return "\n".join(lines)
 
 
+#: Thumbnails embedded in the page (~20 kB each); the rest are linked by path.
+MAX_THUMBNAILS = 200
+
+
 def _thumbnails(out: Path, rows: Sequence[dict]) -> str:
-    figures = []
+    figures, more = [], 0
     for r in rows:
+        if len(figures) >= MAX_THUMBNAILS:
+            more += 1
+            continue
         pid = str(r.get("id", ""))
         path = out / PATIENTS / pid / "thumbnail.png"
         if not pid or not path.is_file():
@@ -485,7 +492,12 @@ def _thumbnails(out: Path, rows: Sequence[dict]) -> str:
         )
     if not figures:
         return '<p class="muted">no thumbnails</p>'
-    return '<div class="grid">\n' + "\n".join(figures) + "\n</div>"
+    tail = (
+        f'<p class="muted">{more} more patients: patients/&lt;id&gt;/thumbnail.png</p>'
+        if more
+        else ""
+    )
+    return '<div class="grid">\n' + "\n".join(figures) + "\n</div>" + tail
 
 
 def _header(spec: CohortSpec, rows: Sequence[dict]) -> str:

@@ -99,11 +99,25 @@ def test_cohort_folder_checks(tmp_path):
 
     done = tmp_path / "done"
     done.mkdir()
-    (done / COHORT_RECORD).write_text(json.dumps({"digest": spec_digest(spec)}))
+    from phantomgen.core.version import __version__
+
+    record = {"digest": spec_digest(spec), "software": {"phantomgen": __version__}}
+    (done / COHORT_RECORD).write_text(json.dumps(record))
     with pytest.raises(CohortError, match="add --resume"):
         run_cohort(spec, done, subjects)
     with pytest.raises(CohortError, match="another spec"):
         run_cohort(parse_spec("[cohort]\nsize = 3\nseed = 12\n"), done, subjects, resume=True)
+    # what does not change a patient does not change the digest: size, name, [execution]
+    grown = parse_spec("[cohort]\nsize = 9\nseed = 11\nname = 'x'\n[execution]\nretries = 5\n")
+    assert spec_digest(grown) == spec_digest(spec)
+    assert spec_digest(parse_spec(MINIMAL + "[imaging]\ndbt_binning = 4\n")) != spec_digest(spec)
+    (done / COHORT_RECORD).write_text(json.dumps({**record, "software": {"phantomgen": "0.0.1"}}))
+    with pytest.raises(CohortError, match="made by phantomgen 0.0.1"):
+        run_cohort(spec, done, subjects, resume=True)
+    with pytest.raises(CohortError, match="is a file"):
+        run_cohort(spec, tmp_path / "other" / "notes.txt", subjects)
+    with pytest.raises(CohortError, match="--only lists no patient"):
+        run_cohort(spec, tmp_path / "b", subjects, only=[])
 
 
 def test_a_birads_class_outside_the_glandular_range_is_refused():
@@ -145,3 +159,43 @@ def test_a_named_error_is_a_failed_patient_not_a_crash(tmp_path):
         "error": "PhantomgenError: no such breast",
     }
     assert list((tmp_path / PATIENTS).iterdir()) == []  # its temporary folder is gone
+
+
+def test_stale_temporaries_go_but_a_held_lease_keeps_its_folder(tmp_path):
+    import fcntl
+    import os
+
+    from phantomgen.population.cohort import PATIENTS, _remove_stale_temporaries
+
+    root = tmp_path / PATIENTS
+    root.mkdir()
+    live, dead, orphan = (root / f".patient-000{i}.tmp-h-1-ab" for i in range(3))
+    for folder in (live, dead, orphan):
+        folder.mkdir()
+        (folder / "x").write_text("partial")
+    for folder in (live, dead):
+        folder.with_name(folder.name + ".lease").touch()
+    fd = os.open(live.with_name(live.name + ".lease"), os.O_RDWR)
+    fcntl.flock(fd, fcntl.LOCK_EX)  # a live attempt
+    try:
+        _remove_stale_temporaries(tmp_path)
+    finally:
+        os.close(fd)
+    assert sorted(p.name for p in root.iterdir()) == [live.name, live.name + ".lease"]
+
+
+def test_run_patient_keeps_a_complete_folder_and_names_a_foreign_one(tmp_path):
+    from phantomgen.population.cohort import PATIENTS, run_patient
+
+    spec = parse_spec(MINIMAL)
+    done = tmp_path / PATIENTS / "patient-0000"
+    done.mkdir(parents=True)
+    (done / "patient.json").write_text(json.dumps({"id": "patient-0000", "status": "ok"}))
+    # a rescheduled task returns the first attempt's patient; nothing is drawn or made
+    assert run_patient(spec, 0, str(tmp_path), _FailingSubjects()) == {
+        "id": "patient-0000",
+        "status": "ok",
+    }
+    (tmp_path / PATIENTS / "patient-0001").mkdir()
+    got = run_patient(spec, 1, str(tmp_path), _FailingSubjects())
+    assert got["status"] == "failed" and "exists without patient.json" in got["error"]
