@@ -212,3 +212,57 @@ def test_sigkill_of_the_whole_run_then_resume(reference, tmp_path):
     # finished patients were not redone
     for n, t in stamps.items():
         assert (out / "patients" / n / "patient.json").stat().st_mtime_ns == t
+
+
+class _Flaky:
+    """The real subjects, but patient 1's make raises a bug-like error (not a named one)."""
+
+    def __init__(self, real, bad_seed: int, log: str):
+        self.real, self.bad_seed, self.log = real, bad_seed, log
+
+    def draw(self, seed):
+        return self.real.draw(seed)
+
+    def make(self, draw):
+        if draw["seed"] == self.bad_seed:
+            with open(self.log, "a") as fh:
+                fh.write("try\n")
+            raise RuntimeError("boom")
+        return self.real.make(draw)
+
+
+def test_an_unnamed_error_is_retried_recorded_and_resumed(tmp_path):
+    import json
+    from dataclasses import asdict
+
+    from dask.distributed import LocalCluster
+
+    from phantomgen.population.cohort import patient_seeds, run_cohort
+    from phantomgen.population.spec import parse_spec
+    from templates.cohort import CohortSubjects
+
+    spec = parse_spec(SPEC.replace("size = 4", "size = 2") + "\n[execution]\nretries = 1\n")
+    real = CohortSubjects(**asdict(spec.subject))
+    bad = real.draw(patient_seeds(spec.cohort.seed, 1)["subject_seed"])["seed"]
+    log = tmp_path / "tries.log"
+    out = tmp_path / "cohort"
+    with LocalCluster(
+        n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None
+    ) as cluster:
+        got = run_cohort(
+            spec, out, _Flaky(real, bad, str(log)), scheduler=cluster.scheduler_address
+        )
+        assert (got["ok"], got["failed"]) == (1, 1)
+        assert log.read_text().count("try") == 2  # 1 + retries
+        failure = json.loads((out / "patients" / "patient-0001.failed.json").read_text())
+        assert failure["error"] == "RuntimeError: boom"
+        assert "raise RuntimeError" in failure["traceback"]
+        rows = _manifest(out)
+        assert [r["status"] for r in rows] == ["ok", "failed"]
+        assert rows[1]["error"] == "RuntimeError: boom"
+        stamp = (out / "patients" / "patient-0000" / "patient.json").stat().st_mtime_ns
+        got = run_cohort(spec, out, real, scheduler=cluster.scheduler_address, resume=True)
+    assert (got["ok"], got["failed"], got["pending"]) == (2, 0, 0)
+    assert not (out / "patients" / "patient-0001.failed.json").exists()
+    assert (out / "patients" / "patient-0000" / "patient.json").stat().st_mtime_ns == stamp
+    assert [r["status"] for r in _manifest(out)] == ["ok", "ok"]
