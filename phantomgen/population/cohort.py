@@ -67,15 +67,26 @@ class CohortError(PhantomgenError):
 
 
 def patient_seeds(cohort_seed: int, index: int) -> dict:
-    """The seeds of patient ``index``: subject (size, density, shape, texture) and image noise.
+    """The seeds of one patient, spawned from the cohort seed.
 
-    Spawned from the cohort seed with ``spawn_key=(index,)``, so they depend on nothing else.
+    Parameters
+    ----------
+    cohort_seed : int
+    index : int
+        Patient index.
+
+    Returns
+    -------
+    dict
+        ``subject_seed`` (size, density, shape and texture) and ``image_seed`` (noise), from
+        ``SeedSequence(cohort_seed, spawn_key=(index,))``: they depend on nothing else.
     """
     state = np.random.SeedSequence(cohort_seed, spawn_key=(index,)).generate_state(2, np.uint32)
     return {"subject_seed": int(state[0]), "image_seed": int(state[1])}
 
 
 def patient_name(index: int) -> str:
+    """Folder name and manifest id of patient ``index``: ``patient-0017``."""
     return f"patient-{index:04d}"
 
 
@@ -83,7 +94,19 @@ def patient_name(index: int) -> str:
 
 
 def thickness_for(spec: CohortSpec, draw: dict) -> tuple[float | None, float | None]:
-    """(thickness mm, force N) of a patient under the spec's thickness rule."""
+    """The compression target of a patient under the spec's thickness rule.
+
+    Parameters
+    ----------
+    spec : CohortSpec
+    draw : dict
+        The patient's subject draw (``birads``, ``volume_quantile``).
+
+    Returns
+    -------
+    (float or None, float or None)
+        (thickness mm, force N): one of the two is None.
+    """
     comp = spec.compression
     if comp.thickness == "force":
         return None, comp.force_n
@@ -177,6 +200,7 @@ def _prune(folder: Path, keep: Sequence[str]) -> None:
 
 
 def _thumbnail(dm_png: Path, out: Path, height: int = 256) -> None:
+    """A ``height``-pixel-high greyscale PNG of the DM preview (Lanczos), written atomically."""
     from PIL import Image
 
     with Image.open(dm_png) as im:

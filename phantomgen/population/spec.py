@@ -157,6 +157,8 @@ class ExecutionSection:
 
 @dataclass(frozen=True)
 class CohortSpec:
+    """A whole cohort spec: one frozen section per TOML table (:func:`load_spec`)."""
+
     cohort: CohortSection
     subject: SubjectSection = SubjectSection()
     compression: CompressionSection = CompressionSection()
