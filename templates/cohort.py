@@ -9,7 +9,7 @@ workers on other machines.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -26,7 +26,10 @@ _CLASSES = ("a", "b", "c", "d")
 
 @dataclass(frozen=True)
 class CohortSubjects:
-    """How a cohort's subjects are drawn and made (the spec's ``[subject]`` table).
+    """How a cohort's subjects are drawn and made: the spec's ``[subject]`` table.
+
+    Every field is given (``CohortSubjects(**asdict(spec.subject))``); the defaults and
+    their checks live in one place, :class:`phantomgen.population.spec.SubjectSection`.
 
     Parameters
     ----------
@@ -40,13 +43,13 @@ class CohortSubjects:
     voxel_mm : float or None
     """
 
-    generator: str = "template"
-    size_density: str = "joint"
-    birads_mix: dict = field(default_factory=lambda: {"a": 0.1, "b": 0.4, "c": 0.4, "d": 0.1})
-    volume_ml: tuple = (200.0, 2000.0)
-    glandular_fraction: tuple = (0.01, 0.60)
-    shape: str = "drawn"
-    voxel_mm: float | None = None
+    generator: str
+    size_density: str
+    birads_mix: dict
+    volume_ml: tuple
+    glandular_fraction: tuple
+    shape: str
+    voxel_mm: float | None
 
     def __post_init__(self):
         if self.size_density != "birads":

@@ -20,6 +20,13 @@ from templates.cohort import CohortSubjects
 MINIMAL = "[cohort]\nsize = 3\nseed = 11\n"
 
 
+def _subjects(**fields) -> CohortSubjects:
+    """The spec's default [subject] table with ``fields`` changed."""
+    from phantomgen.population.spec import SubjectSection
+
+    return CohortSubjects(**{**asdict(SubjectSection()), **fields})
+
+
 def test_patient_seeds_depend_on_cohort_seed_and_index_only():
     a = patient_seeds(5, 17)
     assert a == patient_seeds(5, 17)  # no hidden state
@@ -69,16 +76,16 @@ def test_split_wall_clock_moves_every_timing_and_keeps_the_rest():
 
 
 def test_subject_draws_are_seeded_and_respect_the_spec():
-    subjects = CohortSubjects(generator="synthetic", volume_ml=(300.0, 900.0))
+    subjects = _subjects(generator="synthetic", volume_ml=(300.0, 900.0))
     a = subjects.draw(123)
     assert a == subjects.draw(123)
     draws = [subjects.draw(s) for s in range(300)]
     v = np.array([d["volume_ml"] for d in draws])
     assert v.min() >= 300.0 and v.max() <= 900.0
     assert all(0.0 < d["volume_quantile"] < 1.0 for d in draws)
-    dense = CohortSubjects(size_density="birads", birads_mix={"d": 1.0})
+    dense = _subjects(size_density="birads", birads_mix={"d": 1.0})
     assert {dense.draw(s)["birads"] for s in range(50)} == {"d"}
-    mix = CohortSubjects(size_density="birads", birads_mix={"a": 1.0, "c": 3.0})
+    mix = _subjects(size_density="birads", birads_mix={"a": 1.0, "c": 3.0})
     classes = [mix.draw(s)["birads"] for s in range(400)]
     assert set(classes) == {"a", "c"}
     assert 0.68 < classes.count("c") / 400 < 0.82  # 3 : 1
@@ -124,8 +131,8 @@ def test_a_birads_class_outside_the_glandular_range_is_refused():
     from templates.sampling import SamplingError
 
     with pytest.raises(SamplingError, match="class 'a'.*glandular_fraction = \\[0.05, 0.6\\]"):
-        CohortSubjects(size_density="birads", glandular_fraction=(0.05, 0.6))
-    CohortSubjects(size_density="birads", glandular_fraction=(0.05, 0.6), birads_mix={"b": 1.0})
+        _subjects(size_density="birads", glandular_fraction=(0.05, 0.6))
+    _subjects(size_density="birads", glandular_fraction=(0.05, 0.6), birads_mix={"b": 1.0})
 
 
 def test_reachable_thickness_clips_a_rule_into_what_the_breast_allows(nested_phantom):
