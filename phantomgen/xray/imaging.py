@@ -553,7 +553,8 @@ def simulate(
         total_mas = float(settings.mas)
     mas_view = total_mas / len(views)
     area = float(np.count_nonzero(breast_c)) * central.pixel_mm[0] * central.pixel_mm[1]
-    spr = spr_boone2000(thickness, breast_diameter_from_area(area)) if settings.scatter else 0.0
+    diameter = breast_diameter_from_area(area)
+    spr = spr_boone2000(thickness, spr_diameter_mm(diameter)) if settings.scatter else 0.0
 
     out, view_times = [], []
     for k, view in enumerate(views):
@@ -623,6 +624,8 @@ def simulate(
         "dosimetry": dose,
         "saturated_breast_fraction": max(v.info["saturated_breast_fraction"] for v in out),
         "spr": spr,
+        "breast_diameter_mm": diameter,
+        "spr_diameter_mm": spr_diameter_mm(diameter),
         "grid": asdict(grid) if grid else None,
         "focal_spot_sigma_mm": fs_sigma,
         "detector": asdict(model),
@@ -631,6 +634,32 @@ def simulate(
         "timings": {"total_s": time.perf_counter() - t_start, "views_s": view_times},
     }
     return out, record
+
+
+#: Largest semicircular diameter of Boone et al.'s SPR fit (D = 3–30 cm), and how far a
+#: larger compressed breast may take its SPR at 300 mm: the D^-1.5 term is small there, so
+#: from 300 to 350 mm the fit's SPR changes by at most 3.3 % (at T = 80 mm; tested), while a
+#: breast wider than 350 mm is refused (a unit slip, or a compression no one would image).
+SPR_FIT_DIAMETER_MM = 300.0
+SPR_DIAMETER_LIMIT_MM = 350.0
+
+
+def spr_diameter_mm(diameter_mm: float) -> float:
+    """The diameter the SPR is taken at: the breast's, or 300 mm for 300–350 mm breasts.
+
+    Raises
+    ------
+    ImagingError
+        A breast wider than :data:`SPR_DIAMETER_LIMIT_MM`.
+    """
+    if diameter_mm > SPR_DIAMETER_LIMIT_MM:
+        raise ImagingError(
+            f"the compressed breast is {diameter_mm:.0f} mm across (semicircle of its "
+            f"projected area), wider than the {SPR_DIAMETER_LIMIT_MM:g} mm the scatter model "
+            "(Boone et al. 2000, fitted to 300 mm) is used for; compress it less (a thicker "
+            "compression) or check the units of the phantom (mm)"
+        )
+    return min(diameter_mm, SPR_FIT_DIAMETER_MM)
 
 
 def write_images(

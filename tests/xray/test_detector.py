@@ -440,3 +440,26 @@ def test_wide_scatter_blur_on_blocks_matches_the_full_resolution_blur():
     assert np.abs(fast - full).max() < 0.03 * full.max()
     inner = np.abs(fast - full)[150:750, 50:300].max()
     assert inner < 0.005 * full.max()
+
+
+def test_spr_of_a_breast_wider_than_the_fit_is_taken_at_300_mm():
+    import numpy as np
+    import pytest
+
+    from phantomgen.xray.detector import spr_boone2000
+    from phantomgen.xray.imaging import ImagingError, spr_diameter_mm
+
+    assert spr_diameter_mm(250.0) == 250.0
+    assert spr_diameter_mm(320.0) == 300.0
+    with pytest.raises(ImagingError, match="351 mm across"):
+        spr_diameter_mm(351.0)
+    # Boone et al.'s formula beyond its fit, evaluated directly: from 300 to 350 mm it moves
+    # the SPR by at most 3.3 % over the fit's thicknesses (the bound the clamp relies on)
+    a, b, c = -2.35452817439093, 22.3960980055927, 8.85064260299289
+    t = np.linspace(20.0, 80.0, 61)[:, None]
+    d = np.linspace(300.0, 350.0, 51)[None, :]
+    extrapolated = 1.0 / (a + b * (d / 10.0) ** -1.5 + c * (t / 10.0) ** -0.5)
+    at_300 = spr_boone2000(t[:, 0], 300.0)[:, None]
+    change = np.abs(extrapolated / at_300 - 1.0)
+    assert change.max() < 0.033
+    assert change.max() > 0.03  # the bound is tight: at 80 mm and 350 mm
