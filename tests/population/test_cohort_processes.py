@@ -1,4 +1,5 @@
-"""A cohort survives a lost dask worker and a SIGKILL of the whole run, with identical files.
+"""A cohort survives a lost dask worker, Ctrl-C and a SIGKILL of the whole run, with
+identical files.
 
 Real processes: ``phantomgen population`` as a subprocess, a ``dask scheduler`` and two
 ``dask worker`` processes on loopback.  Every patient folder is compared byte for byte with
@@ -197,12 +198,30 @@ def test_a_killed_worker_loses_no_patient(reference, tmp_path):
     _assert_same_cohort(out, local)
 
 
-def test_sigkill_of_the_whole_run_then_resume(reference, tmp_path):
+def test_ctrl_c_then_sigkill_of_the_whole_run_then_resume(reference, tmp_path):
     spec, local = reference
     out = tmp_path / "killed"
-    run = _cli(spec, "--out", out, "--workers", "2", start_new_session=True)
+    # Ctrl-C (SIGINT; a background process would ignore it without the reset)
+    run = _cli(
+        spec,
+        "--out",
+        out,
+        "--workers",
+        "2",
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
     _wait_for(lambda: len(_complete_patients(out)) >= 1, what="a first patient")
-    os.killpg(run.pid, signal.SIGKILL)  # the client, its scheduler and its workers
+    run.send_signal(signal.SIGINT)
+    said, _ = run.communicate(timeout=120)
+    assert run.returncode == 130, said[-3000:]
+    assert f"continue with phantomgen population {spec} --out {out} --workers 2 --resume" in said
+    after_ctrl_c = _complete_patients(out)
+    assert 1 <= len(after_ctrl_c) < 4
+    assert [r["status"] == "ok" for r in _manifest(out)].count(True) == len(after_ctrl_c)
+    # then SIGKILL of the resumed run: the client, its scheduler and its workers
+    run = _cli(spec, "--out", out, "--resume", "--workers", "2", start_new_session=True)
+    _wait_for(lambda: len(_complete_patients(out)) > len(after_ctrl_c), what="one more patient")
+    os.killpg(run.pid, signal.SIGKILL)
     run.wait(10)
     done_before = _complete_patients(out)
     assert len(done_before) < 4  # killed mid-cohort
