@@ -733,7 +733,9 @@ def run_cohort(
     dict
         ``{"total", "ok", "failed", "pending", "manifest"}``.
     """
-    out = Path(out_dir).absolute()  # not resolve(): the same path on every worker
+    # normalised ("..", ".") but not resolve()d: symlinks stay, so it is the same path on
+    # every worker of a shared file system
+    out = Path(os.path.abspath(out_dir))
     size = spec.cohort.size
     indices = list(range(size)) if only is None else sorted(set(int(i) for i in only))
     bad = [i for i in indices if not 0 <= i < size]
