@@ -570,9 +570,7 @@ def _open_cohort(spec: CohortSpec, out: Path, resume: bool, only) -> None:
         if old.get("spec") != doc["spec"]:  # a new size, name or [execution]
             atomic_write_json(record, doc)
         return
-    if out.exists() and not out.is_dir():
-        raise CohortError(f"--out {out}: is a file; give a folder for the cohort")
-    if out.exists() and any(out.iterdir()):
+    if any(out.iterdir()):  # run_cohort made the folder after refusing a file
         raise CohortError(
             f"--out {out}: exists and is not a cohort folder; pick a new or empty folder"
         )
@@ -634,10 +632,11 @@ def _run_tasks(spec, out, subjects, todo, rows, state, scheduler, n_workers, pro
     # a task key per cohort folder and patient: two runs of one spec into two folders on
     # one scheduler (a cohort and an --only copy) must not share a task
     where = hashlib.sha256(str(out).encode()).hexdigest()[:8]
+    prefix = f"phantomgen-{spec_digest(spec)}-{where}"
     futures = {}
     try:
         for i in todo:
-            key = f"phantomgen-{spec_digest(spec)}-{where}-{patient_name(i)}"
+            key = f"{prefix}-{patient_name(i)}"
             future = client.submit(
                 run_patient,
                 spec,

@@ -21,10 +21,8 @@ import numpy as np
 
 from phantomgen.core.atomic import atomic_write_bytes
 from phantomgen.core.version import __version__
+from phantomgen.population.cohort import PATIENTS
 from phantomgen.population.spec import YAFFE_THICKNESS_MEAN_SD_MM, CohortSpec
-
-#: Folder of the patients inside a cohort folder (``phantomgen.population.cohort.PATIENTS``).
-PATIENTS = "patients"
 
 #: Breast volume of the size model's calibration, mL: median and interquartile range
 #: (``templates.sampling.VOLUME_MEDIAN_ML`` / ``VOLUME_IQR_ML``; copied here because
