@@ -188,6 +188,24 @@ def _refuse_special(path: Path) -> None:
         raise OutputError(f"{path}: is a device, pipe or socket, not a file; give a file path")
 
 
+def _remove_stale_probes(parent: Path) -> None:
+    """Remove the empty ``.phantomgen-probe-PID-*`` folder of a writer killed mid-probe."""
+    try:
+        probes = list(parent.glob(".phantomgen-probe-*-*"))
+    except OSError:
+        return
+    for p in probes:
+        try:
+            pid = int(p.name.split("-")[2])
+        except (IndexError, ValueError):
+            continue
+        if pid != os.getpid() and not _pid_alive(pid):
+            try:
+                os.rmdir(p)  # rmdir: only ever an empty folder
+            except OSError:
+                pass
+
+
 def _check_writable_parent(path: Path) -> None:
     parent = path.parent
     while not parent.exists():
@@ -196,8 +214,9 @@ def _check_writable_parent(path: Path) -> None:
         parent = parent.parent
     if not parent.is_dir():
         raise OutputError(f"{path}: {parent} is a file, so nothing can be created under it")
+    _remove_stale_probes(parent)
     try:  # a real probe: permission bits say nothing on a read-only mount or for root
-        os.rmdir(tempfile.mkdtemp(dir=parent, prefix=".phantomgen-probe-"))
+        os.rmdir(tempfile.mkdtemp(dir=parent, prefix=f".phantomgen-probe-{os.getpid()}-"))
     except OSError as exc:
         raise OutputError(
             f"{path}: cannot write in {parent} ({exc.strerror}); pick another output location"

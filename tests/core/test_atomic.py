@@ -190,3 +190,20 @@ def test_sigkill_mid_overwrite_never_leaves_a_mixed_folder(tmp_path):
     _write_slowly(out, 50.0, None)  # the next writer cleans the dead one's temporary folders
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ph"]
     assert read_phantom(out).provenance == {"r": 50.0}
+
+
+def test_a_writer_killed_mid_probe_leaves_no_probe_folder(tmp_path):
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    stale = tmp_path / f".phantomgen-probe-{dead.pid}-abc"
+    live = tmp_path / f".phantomgen-probe-{os.getpid()}-abc"
+    foreign = tmp_path / ".phantomgen-probe-notapid"
+    for p in (stale, live, foreign):
+        p.mkdir()
+    (tmp_path / f".phantomgen-probe-{dead.pid}-full").mkdir()
+    (tmp_path / f".phantomgen-probe-{dead.pid}-full" / "x").write_text("kept")
+    check_output_folder(tmp_path / "out")
+    left = sorted(p.name for p in tmp_path.iterdir())
+    # the dead writer's empty probe goes; a live one, an unparsed name and a non-empty
+    # folder (not ours to delete) stay
+    assert left == sorted([live.name, foreign.name, f".phantomgen-probe-{dead.pid}-full"])
