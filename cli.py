@@ -283,6 +283,46 @@ def _run_subject(args):
     return (lambda: morph(request, progress=_progress_bar())), record
 
 
+def _lesion_specs(args) -> tuple:
+    from phantomgen.subject.lesions import parse_lesion
+
+    return tuple(parse_lesion(t, "--mass") for t in args.mass or ()) + tuple(
+        parse_lesion(t, "--calc") for t in args.calc or ()
+    )
+
+
+def _placement(args):
+    from phantomgen.subject.lesions import Placement
+
+    return Placement(
+        skin_mm=args.skin_margin,
+        nipple_mm=args.nipple_margin,
+        chest_wall_mm=args.chest_wall_margin,
+        between_mm=args.lesion_gap,
+    )
+
+
+def cmd_lesion(args) -> int:
+    from phantomgen.core.folder import read_phantom, write_phantom
+    from phantomgen.subject.lesions import insert_lesions
+
+    specs = _lesion_specs(args)
+    if not specs:
+        raise UsageError("give at least one lesion: --mass spiculated:7 or --calc cluster:8")
+    phantom = read_phantom(args.phantom)
+    out = insert_lesions(phantom, specs, args.seed, _placement(args))
+    write_phantom(out, args.out)
+    stage = out.provenance["lesion_insertion"]["stage"]
+    for r in out.provenance["lesions"]:
+        c = ", ".join(f"{x:.1f}" for x in r["centre_mm"])
+        print(
+            f"lesion {r['id']}: {r['kind']}:{r['size']:g} {r['material']} at ({c}) mm in "
+            f"{r['parent']}, {r['faces']} faces, {2 * r['extent_mm']:.1f} mm across"
+        )
+    print(f"inserted {len(specs)} lesion(s) {stage}; wrote {args.out}")
+    return 0
+
+
 def cmd_run(args) -> int:
     from phantomgen.pipeline.run import RunConfig, run
     from phantomgen.xray.systems import load_system
@@ -298,6 +338,11 @@ def cmd_run(args) -> int:
         imaging=load_system(args.system),
         dbt=not args.no_dbt,
         image_seed=0 if args.seed is None else args.seed,
+        lesions=_lesion_specs(args),
+        lesion_seed=args.lesion_seed,
+        lesion_stage=args.lesion_stage,
+        lesion_placement=_placement(args),
+        lesion_absent=not args.no_lesion_absent,
     )
     subject, record = _run_subject(args)
     fe_report, fe_bar = _fe_progress() if config.compression == "fe" else (None, None)
@@ -647,6 +692,31 @@ def _compression_options(p) -> None:
     g.add_argument("--steps", type=int, default=10, help="initial FE load steps")
 
 
+def _lesion_options(p) -> None:
+    p.add_argument(
+        "--mass",
+        action="append",
+        default=[],
+        metavar="KIND:RADIUS[@X,Y,Z]",
+        help="a mass: spiculated, circumscribed or lobulated, mean radius in mm (M-SYNTH: 5, 7, "
+        "9), optionally its centre in mm (default: placed in gland); repeatable",
+    )
+    p.add_argument(
+        "--calc",
+        action="append",
+        default=[],
+        metavar="cluster:N[:MATERIAL][@X,Y,Z]",
+        help="a calcification cluster of N specks (VICTRE: 4-10, radius 50-150 um, within 5 mm) "
+        "of calcium_oxalate (default) or hydroxyapatite; repeatable",
+    )
+    p.add_argument("--skin-margin", type=float, default=4.0, help="mm from the skin (4)")
+    p.add_argument("--nipple-margin", type=float, default=10.0, help="mm from the nipple (10)")
+    p.add_argument(
+        "--chest-wall-margin", type=float, default=5.0, help="mm from the chest wall (5)"
+    )
+    p.add_argument("--lesion-gap", type=float, default=5.0, help="mm between lesions (5)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     from phantomgen.core.version import __version__
 
@@ -731,7 +801,33 @@ def build_parser() -> argparse.ArgumentParser:
     rg.add_argument("--force", type=float, default=None, help="paddle force, N (FE only)")
     r.add_argument("--view", choices=["cc", "mlo"], default="cc")
     r.add_argument("--no-dbt", action="store_true", help="the DM image only, no DBT sweep")
+    _lesion_options(r)
+    r.add_argument("--lesion-seed", type=_seed, default=0, help="lesion shapes and places (0)")
+    r.add_argument(
+        "--lesion-stage",
+        choices=["before", "after"],
+        default="before",
+        help="insert lesions before compression (carried by it; default) or after (VICTRE-style)",
+    )
+    r.add_argument(
+        "--no-lesion-absent",
+        action="store_true",
+        help="skip the lesion-absent twin images (and the SDNR in truth.json)",
+    )
     r.set_defaults(func=cmd_run)
+
+    le = sub.add_parser(
+        "lesion", help="insert masses and calcification clusters into a phantom folder"
+    )
+    le.add_argument(
+        "phantom",
+        help="phantom folder: uncompressed (lesions are then carried by the compression) or "
+        "compressed (inserted after compression, VICTRE-style)",
+    )
+    _lesion_options(le)
+    le.add_argument("--seed", type=_seed, required=True, help="lesion shapes and places")
+    le.add_argument("--out", required=True, help="output phantom folder")
+    le.set_defaults(func=cmd_lesion)
 
     pp = sub.add_parser(
         "population", help="a virtual-patient cohort from a TOML spec, on dask.distributed"
@@ -849,6 +945,7 @@ def build_parser() -> argparse.ArgumentParser:
 #: Each command's input paths (argument names), which its output must not replace.
 _INPUTS = {
     "compress": ("phantom",),
+    "lesion": ("phantom",),
     "compare": ("phantom",),
     "image": ("phantom",),
     "project": ("mesh", "geometry"),

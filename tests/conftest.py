@@ -26,3 +26,19 @@ def nested_phantom():
         ),
         provenance={"kind": "test"},
     )
+
+
+@pytest.fixture
+def gland_phantom():
+    """Breast / interior plus three nested FGT levels (a lesion in gland crosses them)."""
+    parts = (
+        ("breast", (60.0, 50.0, 40.0), (60.0, 0.0, 0.0), 4, "skin", None),
+        ("interior", (58.0, 48.0, 38.0), (60.0, 0.0, 0.0), 4, "adipose", "breast"),
+        ("fgt25", (30.0, 24.0, 18.0), (60.0, 0.0, 0.0), 4, "fgt25", "interior"),
+        ("fgt75", (14.0, 11.0, 9.0), (62.0, 3.0, 0.0), 3, "fgt75", "fgt25"),
+        ("fgt100", (5.0, 4.0, 4.0), (63.0, 4.0, 1.0), 3, "fgt100", "fgt75"),
+    )
+    return SurfacePhantom(
+        tuple(Surface(n, *ellipsoid(a, c, k), m, p) for n, a, c, k, m, p in parts),
+        provenance={"kind": "test"},
+    )

@@ -53,6 +53,7 @@ from phantomgen.compress.tissue_mechanics import (
     material_fractions_from_surfaces,
     material_ids,
     mixed_moduli,
+    without_inclusions,
 )
 from phantomgen.core.mesh import (
     boundary_faces,
@@ -484,8 +485,8 @@ def element_materials(phantom: SurfacePhantom, tet: TetResult, options: FEOption
     -------
     ids : (m,) int64
     materials : dict of int to fem.NeoHookean
-    base : (m, 3) float
-        Adipose, glandular, skin fraction per tet.
+    base : (m, 4) float
+        Adipose, glandular, skin, mass fraction per tet (BASE_TISSUES order).
     mech : Mechanics
     """
     mech = load_mechanics(options.mechanics)
@@ -499,7 +500,9 @@ def element_materials(phantom: SurfacePhantom, tet: TetResult, options: FEOption
             phantom.label_volume, tet.nodes, tet.tets, mech.samples
         )
     else:
-        frac, names = material_fractions_from_surfaces(phantom, tet.nodes, tet.tets, mech.samples)
+        frac, names = material_fractions_from_surfaces(
+            without_inclusions(phantom, mech.inclusions), tet.nodes, tet.tets, mech.samples
+        )
     base = base_fractions(frac, names, mech)
     mod = mixed_moduli(base, mech)
     ids, table = material_ids(mod)

@@ -6,8 +6,9 @@ barycentric points, classified by the generalized winding number of every nested
 by the label volume) — and its shear and bulk moduli are mixed from those fractions by a
 stated rule (Voigt, iso-strain, by default; Reuss as the other bound).  The three FGT levels
 of the seed are themselves glandular/adipose mixtures (25, 75, 100 % glandular), so only
-three base tissues carry parameters: adipose, glandular and skin (``data/mechanics.toml``,
-with sources).
+four base tissues carry parameters: adipose, glandular, skin and mass (a lesion;
+``data/mechanics.toml``, with sources).  Calcification specks are *inclusions*: far smaller
+than a tet, they count as the tissue around them.
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ from phantomgen.core.meshcheck import points_inside
 from phantomgen.core.phantom import LabelVolume, SurfacePhantom
 
 DEFAULT_MECHANICS = Path(__file__).parent / "data" / "mechanics.toml"
-BASE_TISSUES = ("adipose", "glandular", "skin")
+BASE_TISSUES = ("adipose", "glandular", "skin", "mass")
 
 # Sample points per tet, as barycentric coordinates (rows sum to 1).  Equal weights: every
 # point stands for the same share of the tet's volume.
@@ -101,6 +102,8 @@ class Mechanics:
     mixing : {"voigt", "reuss"}
     samples : {1, 5, 11}
         Sample points per tet for the tissue fractions.
+    inclusions : tuple of str
+        Surface materials that count as the tissue around them (calcifications).
     source_file : str
     """
 
@@ -109,6 +112,7 @@ class Mechanics:
     form: str = "uncoupled"
     mixing: str = "voigt"
     samples: int = 11
+    inclusions: tuple = ()
     source_file: str = ""
 
     def __post_init__(self):
@@ -145,6 +149,7 @@ class Mechanics:
             "mixing": self.mixing,
             "samples_per_tet": self.samples,
             "fgt_levels": dict(self.fgt_levels),
+            "inclusions": list(self.inclusions),
             "tissues": {
                 k: {
                     "E_kpa": t.E_kpa,
@@ -186,7 +191,7 @@ def load_mechanics(path: str | Path | None = None) -> Mechanics:
         user = read(Path(path))
         files.append(str(path))
         doc["tissues"] = {**doc.get("tissues", {}), **user.get("tissues", {})}
-        for key in ("law", "mixing", "fgt_levels"):
+        for key in ("law", "mixing", "fgt_levels", "inclusions"):
             doc[key] = {**doc.get(key, {}), **user.get(key, {})}
     tissues = {}
     for name, e in doc.get("tissues", {}).items():
@@ -208,6 +213,7 @@ def load_mechanics(path: str | Path | None = None) -> Mechanics:
         form=str(doc.get("law", {}).get("form", "uncoupled")),
         mixing=str(doc.get("mixing", {}).get("rule", "voigt")),
         samples=int(doc.get("mixing", {}).get("samples", 11)),
+        inclusions=tuple(str(m) for m in doc.get("inclusions", {}).get("materials", ())),
         source_file=" + ".join(files),
     )
 
@@ -218,6 +224,27 @@ def tet_sample_points(nodes: np.ndarray, tets: np.ndarray, samples: int = 11) ->
         raise MechanicsError(f"samples must be one of {sorted(_SAMPLES)}, got {samples}")
     corners = np.asarray(nodes, float)[np.asarray(tets)]  # (m, 4, 3)
     return np.einsum("sk,mkd->msd", _SAMPLES[samples], corners)
+
+
+def without_inclusions(phantom: SurfacePhantom, inclusions) -> SurfacePhantom:
+    """The phantom without its inclusion surfaces (their volume counts as their parent's).
+
+    Raises
+    ------
+    MechanicsError
+        An inclusion with surfaces inside it (an inclusion is a leaf: a speck).
+    """
+    drop = {s.name for s in phantom.surfaces if s.material in set(inclusions)}
+    if not drop:
+        return phantom
+    nested = [s.name for s in phantom.surfaces if s.parent in drop]
+    if nested:
+        raise MechanicsError(
+            f"surfaces {nested[:3]} lie inside an inclusion ({sorted(drop)[:3]}); an "
+            "inclusion material (mechanics [inclusions]) must not hold other surfaces"
+        )
+    kept = tuple(s for s in phantom.surfaces if s.name not in drop)
+    return SurfacePhantom(kept, phantom.label_volume, phantom.provenance, phantom.compression)
 
 
 def material_fractions_from_surfaces(
@@ -305,7 +332,7 @@ def material_fractions_from_labels(
 
 
 def base_fractions(fractions: np.ndarray, names, mechanics: Mechanics) -> np.ndarray:
-    """(m, 3) volume fractions of adipose, glandular and skin (BASE_TISSUES order)."""
+    """(m, 4) volume fractions of adipose, glandular, skin and mass (BASE_TISSUES order)."""
     comp = np.zeros((len(names), len(BASE_TISSUES)))
     for i, name in enumerate(names):
         for t, f in mechanics.composition(name).items():

@@ -33,8 +33,10 @@ from phantomgen.core.atomic import (
 from phantomgen.core.errors import PhantomgenError
 from phantomgen.core.folder import read_phantom, write_phantom
 from phantomgen.core.geometry import View
+from phantomgen.core.lesions import lesion_pair
 from phantomgen.core.phantom import SurfacePhantom
 from phantomgen.core.version import __version__
+from phantomgen.subject.lesions import LesionSpec, Placement, insert_lesions
 from phantomgen.xray.imaging import (
     ExposureSettings,
     imaging_frame,
@@ -45,6 +47,7 @@ from phantomgen.xray.imaging import (
 )
 from phantomgen.xray.systems import PRESETS as SYSTEM_PRESETS
 from phantomgen.xray.systems import ImagingSystem
+from phantomgen.xray.truth import sdnr, solid_record, view_boxes
 
 
 class RunConfigError(PhantomgenError):
@@ -85,6 +88,17 @@ class RunConfig:
         subject's seed); a cohort gives each patient and acquisition its own.
     fe : FEOptions or None
         FE settings other than thickness, force and view (default: ``FEOptions()``'s).
+    lesions : tuple of LesionSpec
+        Lesions to insert (:func:`~phantomgen.subject.lesions.insert_lesions`); none by default.
+    lesion_seed : int
+        Seeds their shapes and placement.
+    lesion_stage : {"before", "after"}
+        Insert before compression (carried by it; the default) or into the compressed breast
+        (VICTRE-style, undeformed).
+    lesion_placement : Placement
+    lesion_absent : bool
+        Also image the lesion-absent twin (same exposure and noise seed) into
+        ``images_lesion_absent/``; the SDNR in ``truth.json`` needs it.
     """
 
     compression: str = "fe"
@@ -101,8 +115,23 @@ class RunConfig:
     dbt_dose_factor: float = 1.0
     dicom_subject_id: str | None = None
     fe: FEOptions | None = None
+    lesions: tuple = ()
+    lesion_seed: int = 0
+    lesion_stage: str = "before"
+    lesion_placement: Placement = field(default_factory=Placement)
+    lesion_absent: bool = True
 
     def __post_init__(self):
+        object.__setattr__(self, "lesions", tuple(self.lesions))
+        if not all(isinstance(x, LesionSpec) for x in self.lesions):
+            raise RunConfigError("lesions must be LesionSpec (phantomgen.subject.lesions)")
+        if self.lesion_stage not in ("before", "after"):
+            raise RunConfigError(
+                f"lesion_stage must be 'before' or 'after' compression, got {self.lesion_stage!r}"
+            )
+        seed = self.lesion_seed
+        if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+            raise RunConfigError(f"lesion_seed must be an integer >= 0, got {seed!r}")
         if self.compression not in ("fe", "simple"):
             raise RunConfigError(f"compression must be 'fe' or 'simple', got {self.compression!r}")
         if (self.thickness_mm is None) == (self.force_n is None):
@@ -151,6 +180,17 @@ class RunConfig:
             "dbt_dose_factor": self.dbt_dose_factor,
             "dicom_subject_id": self.dicom_subject_id,
             "fe": asdict(self.fe_options()) if self.compression == "fe" else None,
+            **(
+                {
+                    "lesions": [x.to_dict() for x in self.lesions],
+                    "lesion_seed": self.lesion_seed,
+                    "lesion_stage": self.lesion_stage,
+                    "lesion_placement": asdict(self.lesion_placement),
+                    "lesion_absent": self.lesion_absent,
+                }
+                if self.lesions
+                else {}
+            ),
         }
 
 
@@ -243,6 +283,16 @@ def run(
     report("subject", 1, 1)
     timings["subject_s"] = time.perf_counter() - t0
 
+    # 1b. Lesions inserted before compression (carried by it like every surface).
+    lesion_params = {k: v for k, v in params.items() if k.startswith("lesion")}
+    source = phantom
+    if config.lesions and config.lesion_stage == "before":
+        t0 = time.perf_counter()
+        lesion_digest = _digest({"subject": subject_digest, **lesion_params, "v": __version__})
+        source = _lesioned(out / "lesions", phantom, config, lesion_digest, report)
+        subject_digest = lesion_digest  # the compression's input is the lesioned subject
+        timings["lesions_s"] = time.perf_counter() - t0
+
     # 2. Compression (FE by default; the seed's simple model as baseline).
     t0 = time.perf_counter()
     imaging_keys = (
@@ -254,7 +304,9 @@ def run(
         "dbt_dose_factor",
         "dicom_subject_id",
     )
-    comp_params = {k: v for k, v in params.items() if k not in imaging_keys}
+    comp_params = {
+        k: v for k, v in params.items() if k not in imaging_keys and not k.startswith("lesion")
+    }
     comp_digest = _digest({"subject": subject_digest, **comp_params, "v": __version__})
     comp_dir = out / "compressed"
     compressed = _reuse(comp_dir, comp_digest)
@@ -263,18 +315,26 @@ def run(
         # the stage folder is replaced whole: no stale file of another model stays beside it
         stamp = {".digest": comp_digest.encode()}
         if config.compression == "fe":
-            result = compress_fe(phantom, config.fe_options(), progress=fe_progress)
+            result = compress_fe(source, config.fe_options(), progress=fe_progress)
             write_fe_compression(result, comp_dir, extra=stamp)
             compressed = result.phantom
         else:
-            compressed, comp_record = compress_simple(phantom, config.thickness_mm, config.view)
+            compressed, comp_record = compress_simple(source, config.thickness_mm, config.view)
             write_phantom(compressed, comp_dir, extra={"compression.json": comp_record, **stamp})
     comp_record = json.loads((comp_dir / "compression.json").read_text(encoding="utf-8"))
     report(f"{config.compression} compression", 1, 1)
     timings["compression_s"] = time.perf_counter() - t0
 
+    # 2b. Lesions inserted after compression (VICTRE-style: placed undeformed).
+    union, image_digest = compressed, comp_digest
+    if config.lesions and config.lesion_stage == "after":
+        t0 = time.perf_counter()
+        image_digest = _digest({"c": comp_digest, **lesion_params, "v": __version__})
+        union = _lesioned(out / "lesions", compressed, config, image_digest, report)
+        timings["lesions_s"] = time.perf_counter() - t0
+
     # 3. Path lengths of every imaged view, projected once (in the detector frame).
-    placed, bounds = imaging_frame(compressed)
+    placed, bounds = imaging_frame(union)
     modes = ("dm", "dbt") if config.dbt else ("dm",)
     systems = {"dm": config.imaging, "dbt": _binned(config.imaging, config.dbt_binning)}
     t0 = time.perf_counter()
@@ -290,7 +350,7 @@ def run(
         view_files[mode] = []
         for k, (view, angle) in enumerate(zip(views, angles, strict=True)):
             path = out / "projections" / ("dm.npz" if mode == "dm" else f"dbt_{k:02d}.npz")
-            digest = _digest({"c": comp_digest, "view": view.to_dict()})
+            digest = _digest({"c": image_digest, "view": view.to_dict()})
             if not _projection_is_current(path, digest):
                 lengths = project_phantom(placed, view)
                 meta = {
@@ -315,37 +375,63 @@ def run(
             report("path lengths", len(outputs), n_views)
     timings["projections_s"] = time.perf_counter() - t0
 
-    # 4. Images from those path lengths: DM at the native pitch, DBT at the binned pitch.
+    # 4. Images from those path lengths: DM at the native pitch, DBT at the binned pitch; with
+    # lesions, the lesion-absent twin at the same exposure and noise seed.
     t0 = time.perf_counter()
-    names = [s.name for s in placed.surfaces]
-    images = {}
+    records = union.provenance.get("lesions", []) if config.lesions else []
+    if records:
+        present, absent, absent_sources = lesion_pair(union)
+    else:
+        present, absent, absent_sources = union, None, []
+    present_names = [s.name for s in present.surfaces]
+    images, absent_images = {}, {}
     for mode in modes:
+        exposure = ExposureSettings(
+            seed=config.image_seed,
+            aec_detector_kerma_ugy=config.aec_detector_kerma_ugy,
+            dbt_dose_factor=config.dbt_dose_factor,
+        )
+        stamp = {
+            "c": image_digest,
+            "system": asdict(systems[mode]),
+            "mode": mode,
+            "seed": config.image_seed,
+            "aec": config.aec_detector_kerma_ugy,
+            "dbt_dose": config.dbt_dose_factor,
+            "dicom_subject_id": config.dicom_subject_id,
+        }
+        subject_id = config.dicom_subject_id or str(compressed.provenance.get("seed", "phantomgen"))
         images[mode] = _image(
             out / "images",
-            compressed,
+            present,
             systems[mode],
             mode,
-            ExposureSettings(
-                seed=config.image_seed,
-                aec_detector_kerma_ugy=config.aec_detector_kerma_ugy,
-                dbt_dose_factor=config.dbt_dose_factor,
-            ),
-            _digest(
-                {
-                    "c": comp_digest,
-                    "system": asdict(systems[mode]),
-                    "mode": mode,
-                    "seed": config.image_seed,
-                    "aec": config.aec_detector_kerma_ugy,
-                    "dbt_dose": config.dbt_dose_factor,
-                    "dicom_subject_id": config.dicom_subject_id,
-                }
-            ),
-            lambda k, view, files=view_files[mode]: _load_lengths(files[k], names),
+            exposure,
+            _digest(stamp),
+            lambda k, view, files=view_files[mode]: _load_lengths(files[k], present_names),
             report,
-            config.dicom_subject_id or str(compressed.provenance.get("seed", "phantomgen")),
+            subject_id,
         )
+        if absent is not None and config.lesion_absent:
+            fixed = replace(exposure, mas=images[mode]["total_mas"])
+            absent_images[mode] = _image(
+                out / "images_lesion_absent",
+                absent,
+                systems[mode],
+                mode,
+                fixed,
+                _digest({**stamp, "lesion_absent": True, "mas": fixed.mas}),
+                lambda k, view, files=view_files[mode]: _load_lengths(files[k], absent_sources),
+                report,
+                subject_id + "-lesion-absent",
+            )
     timings["images_s"] = time.perf_counter() - t0
+
+    # 5. Lesion truth beside the images.
+    truth = None
+    if records:
+        truth = _truth(out, source, union, placed, records, views_of, view_files, config)
+        atomic_write_json(out / "images" / "truth.json", truth)
 
     doc = {
         "software": {
@@ -374,10 +460,97 @@ def run(
         },
         "projections": outputs,
         "images": images,
+        **({"lesion_absent_images": absent_images} if absent_images else {}),
+        **(
+            {
+                "lesions": {
+                    "truth": "images/truth.json",
+                    "sdnr_dm": [t.get("sdnr_dm", {}).get("sdnr") for t in truth["lesions"]],
+                }
+            }
+            if truth
+            else {}
+        ),
         "timings": timings,
     }
     atomic_write_json(out / "run.json", doc)
     return doc
+
+
+def _lesioned(folder: Path, phantom: SurfacePhantom, config: RunConfig, digest: str, report):
+    """The phantom with the configured lesions, made or reused from ``folder``."""
+    lesioned = _reuse(folder, digest)
+    if lesioned is None:
+        report("lesions", 0, 1)
+        lesioned = insert_lesions(
+            phantom, config.lesions, config.lesion_seed, config.lesion_placement
+        )
+        write_phantom(lesioned, folder, extra={".digest": digest.encode()})
+    report("lesions", 1, 1)
+    return lesioned
+
+
+def _truth(out, source, union, placed, records, views_of, view_files, config) -> dict:
+    """``images/truth.json``: per lesion its 3-D record before and after compression, its
+    box in every view, and (with the lesion-absent twin) its DM SDNR."""
+    before = config.lesion_stage == "before"
+    after_dir = "compressed" if before else "lesions"
+    lesions = []
+    for rec in records:
+        entry = {
+            k: rec[k]
+            for k in ("id", "kind", "size", "material", "surfaces", "parent", "extent_mm")
+        }
+        entry["inserted"] = f"{config.lesion_stage} compression"
+        entry["before_compression"] = (
+            {
+                **solid_record([source.surface(n) for n in rec["surfaces"]]),
+                "files": [f"lesions/{n}.ply" for n in rec["surfaces"]],
+            }
+            if before
+            else None
+        )
+        entry["after_compression"] = {
+            **solid_record([union.surface(n) for n in rec["surfaces"]]),
+            "files": [f"{after_dir}/{n}.ply" for n in rec["surfaces"]],
+            "frame": "phantom frame (compressed)",
+        }
+        lesions.append(entry)
+    for mode, views in views_of.items():
+        boxes = view_boxes(placed, records, views)
+        for entry, b in zip(lesions, boxes, strict=True):
+            entry[f"{mode}_boxes"] = b if mode == "dbt" else b[0]
+    if config.lesion_absent and (out / "images_lesion_absent" / "dm_raw.tif").is_file():
+        from PIL import Image
+
+        present = np.asarray(Image.open(out / "images" / "dm_raw.tif"), dtype=np.float64)
+        absent = np.asarray(
+            Image.open(out / "images_lesion_absent" / "dm_raw.tif"), dtype=np.float64
+        )
+        offset = json.loads((out / "images" / "dm.json").read_text())["detector"]["offset_adu"]
+        view = views_of["dm"][0]
+        with np.load(view_files["dm"][0]) as z:
+            breast = z[placed.surfaces[0].name]
+            for entry, rec in zip(lesions, records, strict=True):
+                per = [z[n].astype(np.float64) for n in rec["surfaces"]]
+                box = entry["dm_boxes"]["box"]
+                args = (breast, box, view.pixel_mm[0])
+                entry["sdnr_dm"] = sdnr(present, absent, sum(per), *args, offset_adu=offset)
+                if len(per) > 1:  # a cluster: each speck too
+                    entry["sdnr_dm_specks"] = [
+                        sdnr(present, absent, p, *args, offset_adu=offset)
+                        | {"radius_mm": r}
+                        for p, r in zip(per, rec["parameters"]["radii_mm"], strict=True)
+                    ]
+    return {
+        "software": {"phantomgen": __version__},
+        "pixel_convention": "box [c0, r0, c1, r1] inclusive; column c along u (chest wall "
+        "-> nipple), row r along v; pixel (c, r) covers [c-1/2, c+1/2] x [r-1/2, r+1/2]",
+        "images": {"present": "images/", "absent": "images_lesion_absent/"},
+        "lesion_seed": config.lesion_seed,
+        "noise_seed": config.image_seed,
+        "lesions": lesions,
+    }
 
 
 def _reuse(folder: Path, digest: str) -> SurfacePhantom | None:

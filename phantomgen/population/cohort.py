@@ -78,11 +78,17 @@ def patient_seeds(cohort_seed: int, index: int) -> dict:
     Returns
     -------
     dict
-        ``subject_seed`` (size, density, shape and texture) and ``image_seed`` (noise), from
+        ``subject_seed`` (size, density, shape and texture), ``image_seed`` (noise) and
+        ``lesion_seed`` (lesion shapes and places), from
         ``SeedSequence(cohort_seed, spawn_key=(index,))``: they depend on nothing else.
     """
-    state = np.random.SeedSequence(cohort_seed, spawn_key=(index,)).generate_state(2, np.uint32)
-    return {"subject_seed": int(state[0]), "image_seed": int(state[1])}
+    state = np.random.SeedSequence(cohort_seed, spawn_key=(index,)).generate_state(3, np.uint32)
+    # a third word for the lesions: the first two are what they were before lesions existed
+    return {
+        "subject_seed": int(state[0]),
+        "image_seed": int(state[1]),
+        "lesion_seed": int(state[2]),
+    }
 
 
 def patient_name(index: int) -> str:
@@ -278,6 +284,7 @@ def _acquire(spec, index, model, view, system, phantom, draw, seeds, rule, force
         # PatientID and UID source: distinct per cohort, patient and acquisition
         dicom_subject_id=f"{spec_digest(spec)[:8]}-{patient_name(index)}-{name}",
         fe=_fe_options(spec) if model == "fe" else None,
+        **_lesion_config(spec, seeds),
     )
     doc = run(tmp / name, subject=lambda: phantom, subject_record=draw, config=config)
     figures = {"rule_thickness_mm": rule, "uncompressed_height_mm": height}
@@ -415,6 +422,28 @@ def _fe_options(spec: CohortSpec):
     return FEOptions(thickness_mm=MIN_THICKNESS_MM, target_tets=spec.compression.target_tets)
 
 
+def _lesion_config(spec: CohortSpec, seeds: dict) -> dict:
+    """The lesion settings of :class:`RunConfig` (none when the spec has no lesions)."""
+    les = spec.lesions
+    specs = les.specs()
+    if not specs:
+        return {}
+    from phantomgen.subject.lesions import Placement
+
+    return {
+        "lesions": specs,
+        "lesion_seed": seeds["lesion_seed"],
+        "lesion_stage": les.stage,
+        "lesion_absent": les.absent,
+        "lesion_placement": Placement(
+            skin_mm=les.skin_mm,
+            nipple_mm=les.nipple_mm,
+            chest_wall_mm=les.chest_wall_mm,
+            between_mm=les.between_mm,
+        ),
+    }
+
+
 def _acquisition_figures(doc: dict) -> dict:
     comp, dm = doc["compression"], doc["images"]["dm"]
     out = {
@@ -428,6 +457,9 @@ def _acquisition_figures(doc: dict) -> dict:
     }
     if "dbt" in doc["images"]:
         out["dbt_mgd_mgy"] = doc["images"]["dbt"].get("mean_glandular_dose_mgy")
+    if "lesions" in doc:
+        sd = doc["lesions"]["sdnr_dm"]
+        out["lesion_sdnr_dm"] = ";".join("" if x is None else f"{x:.3f}" for x in sd)
     return out
 
 

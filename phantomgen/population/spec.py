@@ -148,6 +148,34 @@ class OutputsSection:
 
 
 @dataclass(frozen=True)
+class LesionsSection:
+    """``[lesions]``: the lesions every patient gets (none by default).
+
+    ``masses`` and ``calcs`` take the CLI's forms (``"spiculated:7"``, ``"cluster:8"``, see
+    :func:`~phantomgen.subject.lesions.parse_lesion`); each patient's lesion shapes and
+    places come from its own seed.  ``stage`` is ``"before"`` (carried by the compression)
+    or ``"after"`` compression; ``absent`` adds the lesion-absent twin images (and the SDNR);
+    the margins are :class:`~phantomgen.subject.lesions.Placement`'s, mm.
+    """
+
+    masses: tuple = ()
+    calcs: tuple = ()
+    stage: str = "before"
+    absent: bool = True
+    skin_mm: float = 4.0
+    nipple_mm: float = 10.0
+    chest_wall_mm: float = 5.0
+    between_mm: float = 5.0
+
+    def specs(self) -> tuple:
+        from phantomgen.subject.lesions import parse_lesion
+
+        return tuple(parse_lesion(t, "--mass") for t in self.masses) + tuple(
+            parse_lesion(t, "--calc") for t in self.calcs
+        )
+
+
+@dataclass(frozen=True)
 class ExecutionSection:
     """``[execution]``: retries per patient and the BLAS / solver threads inside one."""
 
@@ -164,6 +192,7 @@ class CohortSpec:
     compression: CompressionSection = CompressionSection()
     imaging: ImagingSection = ImagingSection()
     outputs: OutputsSection = OutputsSection()
+    lesions: LesionsSection = LesionsSection()
     execution: ExecutionSection = ExecutionSection()
 
     def combos(self) -> list[tuple[str, str, str]]:
@@ -189,6 +218,7 @@ _SECTIONS = {
     "compression": CompressionSection,
     "imaging": ImagingSection,
     "outputs": OutputsSection,
+    "lesions": LesionsSection,
     "execution": ExecutionSection,
 }
 
@@ -234,6 +264,7 @@ def _check(w: _Where, table: str, key: str, value, default):
         ("subject", "size_density"): ("joint", "birads"),
         ("subject", "shape"): ("drawn", "mean"),
         ("compression", "thickness"): ("density_class", "yaffe", "fixed", "force"),
+        ("lesions", "stage"): ("before", "after"),
     }
     lists = {
         ("compression", "models"): ("fe", "simple"),
@@ -257,6 +288,17 @@ def _check(w: _Where, table: str, key: str, value, default):
             raise bad("lists a value twice")
         if not value and key != "keep":
             raise bad("must not be empty")
+        return tuple(value)
+    if table == "lesions" and key in ("masses", "calcs"):
+        from phantomgen.subject.lesions import parse_lesion
+
+        if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
+            raise bad('must be a list of strings such as ["spiculated:7"] or ["cluster:8"]')
+        for v in value:
+            try:
+                parse_lesion(v, "--mass" if key == "masses" else "--calc")
+            except PhantomgenError as exc:
+                raise w.error(table, key, str(exc).split(": ", 1)[-1]) from None
         return tuple(value)
     if (table, key) == ("imaging", "systems"):
         if not isinstance(value, list) or not value or not all(isinstance(v, str) for v in value):
@@ -313,6 +355,10 @@ def _check(w: _Where, table: str, key: str, value, default):
         "force_n": (1.0, 500.0),
         "aec_detector_kerma_ugy": (1.0, 10000.0),
         "dbt_dose_factor": (0.05, 20.0),
+        "skin_mm": (0.0, 100.0),
+        "nipple_mm": (0.0, 100.0),
+        "chest_wall_mm": (0.0, 100.0),
+        "between_mm": (0.0, 100.0),
     }
     if key in positive:
         lo, hi = positive[key]

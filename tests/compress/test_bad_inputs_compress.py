@@ -231,7 +231,7 @@ def test_fe_record_builder_holds_no_times():
         mesh=mesh,
         result=res,
         tet=tet,
-        tissue_fractions=np.ones((len(tet.tets), 3)) / 3,
+        tissue_fractions=np.ones((len(tet.tets), 4)) / 4,
         mechanics=mech,
         options=FEOptions(thickness_mm=30.0),
         frame=(np.array([0, 0, 1.0]), np.array([1.0, 0, 0]), np.array([0, 1.0, 0])),

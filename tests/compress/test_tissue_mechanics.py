@@ -14,8 +14,9 @@ from phantomgen.compress.tissue_mechanics import (
     material_ids,
     mixed_moduli,
     tet_sample_points,
+    without_inclusions,
 )
-from phantomgen.core.phantom import LabelVolume
+from phantomgen.core.phantom import LabelVolume, Surface, SurfacePhantom
 
 
 def test_shipped_table_and_moduli():
@@ -99,8 +100,8 @@ def test_fractions_from_labels():
 
 def test_mixing_rules_brute_force(tmp_path):
     rng = np.random.default_rng(0)
-    names = ("skin", "adipose", "fgt25", "fgt75", "fgt100")
-    frac = rng.dirichlet(np.ones(5), size=50)
+    names = ("skin", "adipose", "fgt25", "fgt75", "fgt100", "mass")
+    frac = rng.dirichlet(np.ones(6), size=50)
     for rule in ("voigt", "reuss"):
         p = tmp_path / f"{rule}.toml"
         p.write_text(f'[mixing]\nrule = "{rule}"\n')
@@ -110,7 +111,8 @@ def test_mixing_rules_brute_force(tmp_path):
         mod = mixed_moduli(base, mech)
         for i in range(len(frac)):  # slow, obvious reference
             g = frac[i, 2] * 0.25 + frac[i, 3] * 0.75 + frac[i, 4]
-            fr = {"skin": frac[i, 0], "glandular": g, "adipose": 1 - frac[i, 0] - g}
+            m = frac[i, 5]
+            fr = {"skin": frac[i, 0], "glandular": g, "mass": m, "adipose": 1 - frac[i, 0] - g - m}
             mus = {t: mech.tissues[t].mu_kpa for t in BASE_TISSUES}
             if rule == "voigt":
                 mu = sum(fr[t] * mus[t] for t in BASE_TISSUES)
@@ -122,3 +124,33 @@ def test_mixing_rules_brute_force(tmp_path):
     same = {k: np.repeat(v[:1], 7) for k, v in mod.items()}
     ids, table = material_ids(same)
     assert len(table) == 1 and (ids == 0).all()
+
+
+def test_mass_is_stiffer_and_calcifications_count_as_their_parent():
+    mech = load_mechanics()
+    assert mech.tissues["mass"].E_kpa == 20.0  # VICTRE breastCompress
+    assert set(mech.inclusions) == {"calcium_oxalate", "hydroxyapatite"}
+    outer = box_mesh((4, 4, 4), size=(20.0, 20.0, 20.0), origin=(-10.0, -10.0, -10.0))
+    import trimesh
+
+    def surf(name, r, material, parent, centre=(0.0, 0.0, 0.0)):
+        m = trimesh.creation.icosphere(subdivisions=3, radius=r)
+        return Surface(name, m.vertices + centre, m.faces, material, parent)
+
+    ph = SurfacePhantom(
+        (
+            surf("skin", 30.0, "skin", None),
+            surf("gland", 25.0, "fgt100", "skin"),
+            surf("lesion_00", 8.0, "mass", "gland"),
+            surf("lesion_01_calc_00", 2.0, "hydroxyapatite", "gland", (0.0, 0.0, 15.0)),
+        )
+    )
+    kept = without_inclusions(ph, mech.inclusions)
+    assert [s.name for s in kept.surfaces] == ["skin", "gland", "lesion_00"]
+    frac, names = material_fractions_from_surfaces(kept, outer.nodes, outer.tets)
+    base = base_fractions(frac, names, mech)
+    # the calcification's sample points count as fgt100 (glandular), the mass's as mass
+    pts = tet_sample_points(outer.nodes, outer.tets).reshape(-1, 3)
+    r = np.linalg.norm(pts, axis=1)
+    assert base[:, 3].sum() == pytest.approx((r < 8.0).sum() / 11, abs=3)
+    assert not np.any(np.isin(names, ["hydroxyapatite"]))

@@ -219,3 +219,77 @@ def test_fe_is_the_default_and_resumes(tmp_path):
     mtime = (tmp_path / "compressed" / "compression.json").stat().st_mtime_ns
     run(tmp_path, lambda: box, {"kind": "test"}, cfg)  # FE reused
     assert (tmp_path / "compressed" / "compression.json").stat().st_mtime_ns == mtime
+
+
+def _check_truth(out, doc):
+    """Every truth box holds the lesion's footprint in the saved path lengths, every view."""
+    truth = json.loads((out / "images" / "truth.json").read_text())
+    assert doc["lesions"]["truth"] == "images/truth.json"
+    for entry in truth["lesions"]:
+        views = [("dm.npz", entry["dm_boxes"])] + [
+            (f"dbt_{b['view']:02d}.npz", b) for b in entry.get("dbt_boxes", [])
+        ]
+        for name, b in views:
+            with np.load(out / "projections" / name) as z:
+                foot = sum(z[n] for n in entry["surfaces"]) > 0
+            rows, cols = np.nonzero(foot)
+            assert rows.size > 0
+            c0, r0, c1, r1 = b["box"]
+            assert cols.min() >= c0 and cols.max() <= c1 and rows.min() >= r0 and rows.max() <= r1
+    return truth
+
+
+def test_a_run_with_a_lesion_has_truth_and_a_lesion_absent_twin(tmp_path, gland_phantom):
+    from phantomgen.subject.lesions import LesionSpec
+
+    config = RunConfig(
+        compression="simple",
+        thickness_mm=40.0,
+        imaging=COARSE_IMAGING,
+        lesions=(LesionSpec("circumscribed", 5.0),),
+        lesion_seed=2,
+    )
+    doc = run(tmp_path, lambda: gland_phantom, {"kind": "test"}, config)
+    truth = _check_truth(tmp_path, doc)
+    (mass,) = truth["lesions"]
+    before, after = mass["before_compression"], mass["after_compression"]
+    # the simple model preserves volume and moves the lesion with the tissue
+    assert after["volume_mm3"] == pytest.approx(before["volume_mm3"], rel=1e-3)
+    assert after["centre_mm"] != before["centre_mm"]
+    assert len(mass["dbt_boxes"]) == 5
+    # the twin: same exposure, same noise seed; the images differ only where the lesion is
+    present = json.loads((tmp_path / "images" / "dm.json").read_text())
+    absent = json.loads((tmp_path / "images_lesion_absent" / "dm.json").read_text())
+    assert absent["total_mas"] == present["total_mas"] and absent["settings"]["seed"] == 0
+    from PIL import Image
+
+    a = np.asarray(Image.open(tmp_path / "images_lesion_absent" / "dm_raw.tif"), float)
+    p = np.asarray(Image.open(tmp_path / "images" / "dm_raw.tif"), float)
+    c0, r0, c1, r1 = mass["dm_boxes"]["box"]
+    inside = np.zeros(a.shape, bool)
+    inside[r0 : r1 + 1, c0 : c1 + 1] = True
+    assert (a - p)[inside].mean() > 0  # the mass attenuates more than the gland it replaced
+    # a 1.06 g/cm3 mass replacing 75-100 % gland: a faint but positive signal
+    assert mass["sdnr_dm"]["signal_adu"] > 0 and mass["sdnr_dm"]["sdnr"] > 0
+    assert doc["lesions"]["sdnr_dm"] == [mass["sdnr_dm"]["sdnr"]]
+
+
+def test_lesions_after_compression_in_mlo(tmp_path, gland_phantom):
+    from phantomgen.subject.lesions import LesionSpec
+
+    config = RunConfig(
+        compression="simple",
+        thickness_mm=40.0,
+        view="mlo",
+        # 0.1 mm pixels: a 50-150 um speck shadows a few pixel centres
+        imaging=ImagingSystem("fine-test", "phantomgen", "test", COARSE, dm_pixel_mm=0.1),
+        dbt=False,
+        lesions=(LesionSpec("circumscribed", 4.0), LesionSpec("cluster", 5)),
+        lesion_stage="after",
+        lesion_absent=False,
+    )
+    doc = run(tmp_path, lambda: gland_phantom, {"kind": "test"}, config)
+    truth = _check_truth(tmp_path, doc)
+    assert [e["before_compression"] for e in truth["lesions"]] == [None, None]
+    assert truth["lesions"][1]["after_compression"]["files"][0].startswith("lesions/")
+    assert not (tmp_path / "images_lesion_absent").exists()

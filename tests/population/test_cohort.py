@@ -32,9 +32,10 @@ def test_patient_seeds_depend_on_cohort_seed_and_index_only():
     assert a == patient_seeds(5, 17)  # no hidden state
     # the same as the 18th child of SeedSequence(5).spawn(n), whatever n is
     child = np.random.SeedSequence(5).spawn(40)[17]
-    assert a == dict(
-        zip(["subject_seed", "image_seed"], map(int, child.generate_state(2)), strict=True)
-    )
+    names = ["subject_seed", "image_seed", "lesion_seed"]
+    assert a == dict(zip(names, map(int, child.generate_state(3)), strict=True))
+    # the lesion seed came later: the first two are the words they were before it
+    assert list(a.values())[:2] == list(map(int, child.generate_state(2)))
     seeds = {tuple(patient_seeds(5, i).values()) for i in range(200)}
     assert len(seeds) == 200
     assert patient_seeds(6, 17) != a
