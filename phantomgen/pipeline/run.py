@@ -533,8 +533,7 @@ def _truth(out, source, union, placed, records, views_of, view_files, config) ->
             breast = z[placed.surfaces[0].name]
             for entry, rec in zip(lesions, records, strict=True):
                 per = [z[n].astype(np.float64) for n in rec["surfaces"]]
-                box = entry["dm_boxes"]["box"]
-                args = (breast, box, view.pixel_mm[0])
+                args = (breast, view.pixel_mm[0])
                 entry["sdnr_dm"] = sdnr(present, absent, sum(per), *args, offset_adu=offset)
                 if len(per) > 1:  # a cluster: each speck too
                     entry["sdnr_dm_specks"] = [

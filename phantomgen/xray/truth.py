@@ -18,7 +18,7 @@ from phantomgen.core.mesh import mesh_volume
 from phantomgen.core.phantom import SurfacePhantom
 from phantomgen.xray.project import project_vertices
 
-#: Least side of the background region around a lesion for the SDNR's noise, mm.
+#: Side of the square around a lesion's core whose lesion-absent pixels give the SDNR's noise.
 SDNR_BACKGROUND_MM = 5.0
 
 
@@ -93,14 +93,15 @@ def view_boxes(placed: SurfacePhantom, records: list[dict], views: list[View]) -
     return out
 
 
-def _roi(box, shape, pixel_mm: float, least_mm: float):
-    """Slices of a square region centred on ``box``, at least ``least_mm`` and 2× the box."""
-    c0, r0, c1, r1 = box
-    half = max(least_mm / pixel_mm / 2.0, c1 - c0 + 1, r1 - r0 + 1)
-    cc, rc = (c0 + c1) / 2.0, (r0 + r1) / 2.0
-    rows, cols = shape
-    cs = slice(max(int(cc - half), 0), min(int(np.ceil(cc + half)) + 1, cols))
-    rs = slice(max(int(rc - half), 0), min(int(np.ceil(rc + half)) + 1, rows))
+def _square(centre_rc, shape, side_px: float):
+    """Slices of a square of ``side_px`` pixels centred on (row, col), clipped to ``shape``."""
+    half = side_px / 2.0
+    rs = slice(
+        max(int(round(centre_rc[0] - half)), 0), min(int(round(centre_rc[0] + half)) + 1, shape[0])
+    )
+    cs = slice(
+        max(int(round(centre_rc[1] - half)), 0), min(int(round(centre_rc[1] + half)) + 1, shape[1])
+    )
     return rs, cs
 
 
@@ -109,7 +110,6 @@ def sdnr(
     absent: np.ndarray,
     lesion_mm: np.ndarray,
     breast_mm: np.ndarray,
-    box,
     pixel_mm: float,
     background_mm: float = SDNR_BACKGROUND_MM,
     offset_adu: float = 0.0,
@@ -125,7 +125,6 @@ def sdnr(
         The lesion's path length per pixel, mm.
     breast_mm : (rows, cols) float
         The breast's path length per pixel, mm (the background is taken in the breast).
-    box : [c0, r0, c1, r1]
     pixel_mm : float
     background_mm : float
     offset_adu : float
@@ -134,22 +133,29 @@ def sdnr(
     Returns
     -------
     dict
-        ``sdnr`` = (mean absent − mean present over the lesion core) / std of the
-        lesion-absent image in a square of side max(``background_mm``, 2 × box) around the
-        lesion (noise and anatomical background); the core is where the lesion's path length
-        is ≥ half its maximum.  Also ``signal_adu``, ``noise_adu``, ``core_pixels``,
-        ``background_pixels``, ``contrast`` (signal / mean absent in the core).
+        ``sdnr`` = (mean absent − mean present over the lesion core) / (standard deviation of
+        the lesion-absent image over the background region): the core is where the lesion's
+        path length is ≥ half its maximum; the background region is the core together with
+        a square of side ``background_mm`` centred on it, breast pixels only — the noise and
+        the anatomy the lesion sits on, at its own place.  Also ``signal_adu``, ``noise_adu``,
+        ``contrast`` (signal / (mean absent − offset) in the core), ``core_pixels``,
+        ``background_pixels``, ``peak_path_mm``.
     """
     lesion_mm = np.asarray(lesion_mm)
     peak = float(lesion_mm.max())
     if peak <= 0:
         raise TruthError("the lesion casts no shadow in this view (zero path length)")
     core = lesion_mm >= 0.5 * peak
-    rs, cs = _roi(box, lesion_mm.shape, pixel_mm, background_mm)
-    bg = np.asarray(absent, float)[rs, cs][np.asarray(breast_mm)[rs, cs] > 0]
+    region = core.copy()
+    rc = np.argwhere(core).mean(axis=0)
+    rs, cs = _square(rc, core.shape, background_mm / pixel_mm)
+    region[rs, cs] = True
+    region &= np.asarray(breast_mm) > 0
+    absent = np.asarray(absent, float)
+    bg = absent[region]
     if bg.size < 16:
         raise TruthError("fewer than 16 breast pixels around the lesion for the noise")
-    a = float(np.asarray(absent, float)[core].mean())
+    a = float(absent[core].mean())
     p = float(np.asarray(present, float)[core].mean())
     noise = float(bg.std(ddof=1))
     return {

@@ -60,12 +60,12 @@ def test_sdnr_closed_form():
     core = lesion >= 4.5
     present = absent - 50.0 * core
     breast = np.full(shape, 40.0)
-    got = sdnr(present, absent, lesion, breast, [91, 91, 109, 109], 0.1, offset_adu=0.0)
+    got = sdnr(present, absent, lesion, breast, 0.1, offset_adu=0.0)
     assert got["core_pixels"] == int(core.sum())
     assert got["signal_adu"] == pytest.approx(50.0)
-    # noise from the lesion-absent image in a 5 mm (50-pixel) square: sigma 10 within 5 %
+    # noise from the lesion-absent image in the core and a 5 mm (50-pixel) square around it
     assert got["noise_adu"] == pytest.approx(10.0, rel=0.05)
     assert got["sdnr"] == pytest.approx(5.0, rel=0.05)
     assert got["contrast"] == pytest.approx(0.05, rel=0.01)
     with pytest.raises(TruthError, match="no shadow"):
-        sdnr(present, absent, 0 * lesion, breast, [91, 91, 109, 109], 0.1)
+        sdnr(present, absent, 0 * lesion, breast, 0.1)
