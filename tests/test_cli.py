@@ -144,3 +144,43 @@ def test_segment_missing_ct_exits_2_with_the_path(tmp_path, capsys):
     assert main(["segment", str(missing), "--out", str(tmp_path / "s")]) == 2
     err = capsys.readouterr().err
     assert "phantomgen segment: error" in err and "nope.nrrd" in err
+
+
+@pytest.mark.slow
+def test_lesion_inserts_and_writes_a_phantom_that_reads_back(tmp_path, gland_phantom, capsys):
+    write_phantom(gland_phantom, tmp_path / "in")
+    args = ["lesion", str(tmp_path / "in"), "--mass", "circumscribed:4", "--calc", "cluster:5"]
+    assert main([*args, "--seed", "3", "--out", str(tmp_path / "out")]) == 0
+    out = capsys.readouterr().out
+    assert (
+        "lesion 0: circumscribed:4 mass" in out and "inserted 2 lesion(s) before compression" in out
+    )
+    ph = read_phantom(tmp_path / "out")  # validated on reading: the carving nests
+    names = [s.name for s in ph.surfaces]
+    assert "lesion_00" in names and sum(n.startswith("lesion_01_calc_") for n in names) == 5
+    assert ph.provenance["lesion_insertion"]["seed"] == 3
+
+
+def test_lesion_errors_are_named(tmp_path, gland_phantom, capsys):
+    write_phantom(gland_phantom, tmp_path / "in")
+    args = ["lesion", str(tmp_path / "in"), "--mass", "circumscribed:4"]
+    assert (
+        main(
+            [
+                "lesion",
+                str(tmp_path / "in"),
+                "--mass",
+                "spiky:3",
+                "--seed",
+                "1",
+                "--out",
+                str(tmp_path / "x"),
+            ]
+        )
+        == 2
+    )
+    assert "kind 'spiky'" in capsys.readouterr().err
+    assert main(["lesion", str(tmp_path / "in"), "--seed", "1", "--out", str(tmp_path / "x")]) == 2
+    assert "at least one lesion" in capsys.readouterr().err
+    assert main([*args, "--seed", "1", "--out", str(tmp_path / "in")]) == 2
+    assert "would overwrite the input" in capsys.readouterr().err

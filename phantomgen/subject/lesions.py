@@ -24,10 +24,11 @@ from scipy.spatial import cKDTree
 from phantomgen.core.errors import PhantomgenError
 from phantomgen.core.lesions import ABSENT_PREFIX, CARVE_GAP_MM, LESION_PREFIX, has_lesions
 from phantomgen.core.mesh import mesh_volume
-from phantomgen.core.meshcheck import points_inside, surface_problems, surfaces_intersect
+from phantomgen.core.meshcheck import points_inside, surfaces_intersect
 from phantomgen.core.phantom import Surface, SurfacePhantom
 from phantomgen.core.version import __version__
 from phantomgen.subject import lesion_shapes
+from phantomgen.subject.surfaces import drop_small_shells
 
 MASS_KINDS = ("spiculated", "circumscribed", "lobulated")
 CALC_KINDS = ("cluster",)
@@ -37,6 +38,8 @@ GLAND_MATERIALS = ("fgt25", "fgt75", "fgt100", "glandular")
 #: Largest mass radius, mm (a 30 mm radius mass fills a small breast).
 MAX_MASS_RADIUS_MM = 30.0
 MAX_SPECKS = 50
+#: Closed pieces of carved tissue smaller than this are dropped, mm³.
+MIN_FRAGMENT_MM3 = 1e-5
 
 
 class LesionError(PhantomgenError):
@@ -289,6 +292,36 @@ def _manifold(vertices, faces):
     )
 
 
+def _carved_problems(v: np.ndarray, f: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> list:
+    """Why a carved surface is not valid: closed and consistently oriented everywhere, and
+    not self-intersecting where it changed (its faces within ``lo``-``hi``; the rest are the
+    original's, valid already).  The whole-surface check costs seconds on a breast."""
+    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    key = e[:, 0] * len(v) + e[:, 1]
+    rev = e[:, 1] * len(v) + e[:, 0]
+    if len(np.unique(key)) != len(key) or not np.isin(rev, key).all():
+        return ["not closed, or not consistently oriented"]
+    if mesh_volume(v, f) <= 0:
+        return ["encloses no positive volume"]
+    tri = v[f]
+    near = np.all((tri.max(axis=1) >= lo) & (tri.min(axis=1) <= hi), axis=1)
+    local = _local_problems(v, f[near])
+    return [local] if local else []
+
+
+def _local_problems(v: np.ndarray, f: np.ndarray) -> str:
+    """A self-intersection or a degenerate face among ``f`` ('' if none)."""
+    from phantomgen.core.meshcheck import self_intersecting_pairs
+
+    tri = v[f]
+    cross = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    longest2 = ((tri[:, [1, 2, 0]] - tri) ** 2).sum(axis=2).max(axis=1)
+    if (cross <= 1e-12 * longest2).any():  # meshcheck's sliver criterion (shape, not size)
+        return "degenerate faces where it was cut"
+    pairs = self_intersecting_pairs(v, f)
+    return f"{len(pairs)} self-intersecting face pairs where it was cut" if len(pairs) else ""
+
+
 def _carve(surface: Surface, cutters: list) -> Surface | None:
     """``surface`` minus the union of ``cutters`` (manifold3d); ``None`` when nothing is left."""
     import manifold3d as m3
@@ -299,7 +332,13 @@ def _carve(surface: Surface, cutters: list) -> Surface | None:
     if len(f) == 0:
         return None
     v = np.asarray(out.vert_properties, dtype=np.float64)[:, :3].copy()
-    problems = surface_problems(v, f)
+    # slivers of tissue the boolean leaves where a cutter grazes the surface (far below a
+    # speck's 5e-4 mm³, the smallest cavity a lesion makes)
+    v, f = drop_small_shells(v, f, MIN_FRAGMENT_MM3)
+    if len(f) == 0:
+        return None
+    pts = np.vstack([np.asarray(c.to_mesh64().vert_properties)[:, :3] for c in cutters])
+    problems = _carved_problems(v, f, pts.min(axis=0) - 1.0, pts.max(axis=0) + 1.0)
     if problems:
         raise LesionError(
             f"carving the lesion out of surface {surface.name!r} left an invalid surface "

@@ -274,6 +274,7 @@ def test_a_run_with_a_lesion_has_truth_and_a_lesion_absent_twin(tmp_path, gland_
     assert doc["lesions"]["sdnr_dm"] == [mass["sdnr_dm"]["sdnr"]]
 
 
+@pytest.mark.slow
 def test_lesions_after_compression_in_mlo(tmp_path, gland_phantom):
     from phantomgen.subject.lesions import LesionSpec
 

@@ -68,6 +68,10 @@ def test_combos_and_their_names():
         (MINIMAL + "[subject]\nbirads_mix = { a = 0, b = 0 }\n", 5, ["birads_mix", "> 0"]),
         (MINIMAL + "[compression]\ndensity_class_mm = { e = 40 }\n", 5, ["density_class_mm"]),
         (MINIMAL + "[outputs]\nbeta = 1\n", 5, ["beta", "true or false"]),
+        (MINIMAL + "[lesions]\nmasses = ['spiky:7']\n", 5, ["masses", "'spiky'"]),
+        (MINIMAL + "[lesions]\n\ncalcs = ['cluster:70']\n", 6, ["calcs", "1-50"]),
+        (MINIMAL + "[lesions]\nstage = 'during'\n", 5, ["stage", "'before'"]),
+        (MINIMAL + "[lesions]\nskin_mm = -1\n", 5, ["skin_mm", "0-100"]),
     ],
 )
 def test_a_bad_spec_names_file_line_and_key(text, line, words):
@@ -100,3 +104,17 @@ def test_systems_are_checked_and_relative_files_resolved(tmp_path):
     with pytest.raises(SpecError) as err:
         load_spec(tmp_path / "c.toml")
     assert str(tmp_path / "sys" / "my.toml") in str(err.value)
+
+
+def test_lesions_become_run_settings_with_the_patients_own_seed():
+    from phantomgen.population.cohort import _lesion_config, patient_seeds
+    from phantomgen.subject.lesions import LesionSpec
+
+    spec = parse_spec(
+        MINIMAL + '[lesions]\nmasses = ["spiculated:7"]\ncalcs = ["cluster:8"]\nstage = "after"\n'
+    )
+    seeds = patient_seeds(1, 4)
+    got = _lesion_config(spec, seeds)
+    assert got["lesions"] == (LesionSpec("spiculated", 7.0), LesionSpec("cluster", 8))
+    assert got["lesion_seed"] == seeds["lesion_seed"] and got["lesion_stage"] == "after"
+    assert _lesion_config(parse_spec(MINIMAL), seeds) == {}  # no lesions: run as before

@@ -79,6 +79,7 @@ def test_a_mass_replaces_the_tissue_it_occupies(gland_phantom):
     assert {"fgt75", "fgt100"} <= set(want[inside])  # it did replace both levels
 
 
+@pytest.mark.slow
 def test_placement_is_seeded_in_gland_and_keeps_its_margins(gland_phantom):
     specs = [LesionSpec("circumscribed", 3.0), LesionSpec("cluster", 6)]
     a = insert_lesions(gland_phantom, specs, seed=11)
@@ -122,7 +123,9 @@ def test_bad_placements_are_named(gland_phantom):
             Placement(chest_wall_mm=40.0),
         )
     with pytest.raises(LesionError, match="no place in fibroglandular tissue within"):
-        insert_lesions(gland_phantom, [LesionSpec("circumscribed", 30.0)], 1)
+        insert_lesions(
+            gland_phantom, [LesionSpec("circumscribed", 30.0)], 1, Placement(max_tries=40)
+        )
     with pytest.raises(LesionError, match="no lesions given"):
         insert_lesions(gland_phantom, [], 1)
     once = insert_lesions(gland_phantom, [LesionSpec("circumscribed", 3.0)], 1)
@@ -130,6 +133,7 @@ def test_bad_placements_are_named(gland_phantom):
         insert_lesions(once, [LesionSpec("circumscribed", 3.0)], 1)
 
 
+@pytest.mark.slow
 def test_after_compression_insertion_keeps_the_paddles(gland_phantom):
     compressed, _ = compress_simple(gland_phantom, 40.0, "cc")
     union = insert_lesions(compressed, [LesionSpec("circumscribed", 4.0)], seed=5)

@@ -14,11 +14,16 @@ SWEEP = SystemGeometry("truth-test", 650.0, 600.0, 0.25, 50.0, 7)
 ROTATING = SystemGeometry("truth-rot", 650.0, 600.0, 0.25, 15.0, 5, detector_rotates=True)
 
 
+@pytest.fixture(scope="module")
+def masses():
+    rng = np.random.default_rng(4)
+    return {"spiculated": spiculated_mass(2.5, rng), "circumscribed": circumscribed_mass(2.5, rng)}
+
+
 @pytest.mark.parametrize("geometry", [SWEEP, ROTATING], ids=["stationary", "rotating"])
 @pytest.mark.parametrize("kind", ["spiculated", "circumscribed"])
-def test_every_box_holds_the_lesion_footprint_and_is_tight(geometry, kind):
-    make = spiculated_mass if kind == "spiculated" else circumscribed_mass
-    m = make(2.5, np.random.default_rng(4))
+def test_every_box_holds_the_lesion_footprint_and_is_tight(geometry, kind, masses):
+    m = masses[kind]
     v = m.vertices + [30.0, 12.0, 20.0]  # in a 40 mm thick breast on the support at z = 0
     bounds = np.array([[0.0, -40.0, 0.0], [70.0, 40.0, 40.0]])
     for view in breast_views(geometry, bounds):
@@ -43,8 +48,8 @@ def test_a_box_off_the_detector_is_flagged():
     assert lesion_box(sphere.vertices + [10.0, 0.0, 10.0], view)["in_field"]
 
 
-def test_volume_centroid_matches_trimesh():
-    m = spiculated_mass(3.0, np.random.default_rng(1))
+def test_volume_centroid_matches_trimesh(masses):
+    m = masses["spiculated"]
     want = trimesh.Trimesh(m.vertices, m.faces, process=False).center_mass
     np.testing.assert_allclose(volume_centroid(m.vertices, m.faces), want, atol=1e-9)
     with pytest.raises(TruthError, match="no volume"):
