@@ -526,7 +526,11 @@ def cmd_image(args) -> int:
     settings = ExposureSettings(
         mas=args.mas, scatter=not args.no_scatter, noise=not args.no_noise, seed=args.seed
     )
+    from phantomgen.core.lesions import lesion_pair
+
     phantom = read_phantom(args.phantom)
+    if args.lesion_absent:
+        phantom = lesion_pair(phantom)[1]
     views, record = simulate(phantom, system, args.mode, settings, progress=_progress_bar())
     with atomic_folder(args.out) as out:
         written = write_images(
@@ -903,6 +907,11 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--laterality", choices=["L", "R"], default="L")
     m.add_argument("--no-noise", action="store_true", help="expected image, no noise")
     m.add_argument("--no-scatter", action="store_true", help="primary only")
+    m.add_argument(
+        "--lesion-absent",
+        action="store_true",
+        help="a phantom with lesions: image its lesion-absent twin (default: with the lesions)",
+    )
     m.set_defaults(func=cmd_image)
 
     a = sub.add_parser("analyze", help="power-law exponent and fractal dimension of an image")

@@ -71,8 +71,14 @@ def cost(phantom) -> list[dict]:
         comp_p, _ = compress_simple(present, 50.0, "cc")
         placed, bounds = imaging_frame(comp_p)
         view = imaging_views(bounds, system, "dm")[0]
-        lesion = type(present)(
-            tuple(s for s in placed.surfaces if s.name in rec["surfaces"]), None, {}, None
+        from phantomgen.core.phantom import Surface, SurfacePhantom
+
+        lesion = SurfacePhantom(
+            tuple(
+                Surface(s.name, s.vertices, s.faces, s.material, None)
+                for s in placed.surfaces
+                if s.name in rec["surfaces"]
+            )
         )
         t0 = time.perf_counter()
         stacked_path_lengths(lesion, view)

@@ -42,6 +42,7 @@ from phantomgen.core.geometry import (
     breast_views,
     check_detector_memory,
 )
+from phantomgen.core.lesions import is_absent_overlay, lesion_pair
 from phantomgen.core.phantom import SurfacePhantom
 from phantomgen.xray.detector import (
     VICTRE_GRID,
@@ -463,7 +464,8 @@ def simulate(
     phantom : SurfacePhantom
         Compressed (``phantom.compression`` set: CC or MLO), outermost surface first.  It
         is placed by :func:`imaging_frame`; an uncompressed phantom raises
-        :class:`ImagingError`.
+        :class:`ImagingError`.  A phantom with lesions is imaged with them (its lesion-absent
+        twin: :func:`~phantomgen.core.lesions.lesion_pair`).
     system : ImagingSystem
     mode : {"dm", "dbt"}
     settings : ExposureSettings
@@ -499,6 +501,10 @@ def simulate(
                 f"{name} must be {'an' if cls.__name__[0] in 'AEIOU' else 'a'} {cls.__name__} "
                 f"({how}), got {type(value).__name__}"
             )
+    if any(is_absent_overlay(sf) for sf in phantom.surfaces):
+        # a phantom with lesions holds the replaced tissue twice (carved, and as it was in
+        # the absent_ overlays): this images the lesion-present phantom
+        phantom = lesion_pair(phantom)[0]
     report = progress or (lambda stage, done, total: None)
     t_start = time.perf_counter()
     rng = np.random.default_rng(settings.seed)

@@ -294,3 +294,57 @@ def test_lesions_after_compression_in_mlo(tmp_path, gland_phantom):
     assert [e["before_compression"] for e in truth["lesions"]] == [None, None]
     assert truth["lesions"][1]["after_compression"]["files"][0].startswith("lesions/")
     assert not (tmp_path / "images_lesion_absent").exists()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("view", ["cc", "mlo"])
+def test_fe_carries_a_lesion_and_its_boxes_hold_in_every_view(tmp_path, view):
+    import manifold3d as m3
+
+    from phantomgen.compress.fe import FEOptions
+    from phantomgen.core.phantom import Surface, SurfacePhantom
+
+    def half(axes, cut):  # a half ellipsoid on the chest wall x = 0 (cut at x = cut)
+        m = m3.Manifold.sphere(1.0, 48).scale(axes).trim_by_plane((1.0, 0.0, 0.0), cut)
+        mesh = m.to_mesh64()
+        return np.asarray(mesh.vert_properties)[:, :3], np.asarray(mesh.tri_verts, np.int64)
+
+    def ell(axes, centre):
+        m = m3.Manifold.sphere(1.0, 32).scale(axes).translate(centre).to_mesh64()
+        return np.asarray(m.vert_properties)[:, :3], np.asarray(m.tri_verts, np.int64)
+
+    gland_phantom = SurfacePhantom(
+        (
+            Surface("breast", *half((70.0, 50.0, 40.0), 0.0), "skin", None),
+            Surface("interior", *half((68.0, 48.0, 38.0), 0.5), "adipose", "breast"),
+            Surface("fgt25", *ell((25.0, 20.0, 15.0), (35.0, 0.0, 0.0)), "fgt25", "interior"),
+            Surface("fgt75", *ell((12.0, 10.0, 8.0), (37.0, 3.0, 0.0)), "fgt75", "fgt25"),
+        )
+    )
+    from phantomgen.core.folder import read_phantom
+    from phantomgen.core.lesions import lesion_pair
+    from phantomgen.core.meshcheck import surface_problems, surfaces_intersect
+    from phantomgen.subject.lesions import LesionSpec
+
+    config = RunConfig(
+        thickness_mm=45.0,
+        view=view,
+        imaging=COARSE_IMAGING,
+        dbt=view == "cc",  # the sweep's boxes once; MLO: the DM
+        lesions=(LesionSpec("circumscribed", 5.0, centre_mm=(37.0, 3.0, 5.0)),),
+        lesion_absent=False,
+        fe=FEOptions(thickness_mm=1.0, target_tets=2000),
+    )
+    doc = run(tmp_path, lambda: gland_phantom, {"kind": "test"}, config)
+    _check_truth(tmp_path, doc)
+    # the carried lesion: valid, inside its parent, crossing no tissue surface
+    present, _, _ = lesion_pair(read_phantom(tmp_path / "compressed"))
+    lesion = present.surface("lesion_00")
+    assert surface_problems(lesion.vertices, lesion.faces) == []
+    for s in present.surfaces:
+        if s.name != "lesion_00":
+            assert len(surfaces_intersect(lesion.vertices, lesion.faces, s.vertices, s.faces)) == 0
+    from phantomgen.core.meshcheck import points_inside
+
+    parent = present.surface(lesion.parent)
+    assert points_inside(parent.vertices, parent.faces, lesion.vertices).all()
