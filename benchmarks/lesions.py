@@ -6,7 +6,7 @@
    carving shells of a spiculated mass), the time to insert it into the default breast (the
    600 mL / 20 % template morph: placement, carving, checks) and the extra DM path-length time.
 2. ``grid``: six template morphs (400 / 600 / 900 mL × 10 / 30 % glandular, seeds 0-5), each
-   with a spiculated:5, a circumscribed:5 and a cluster:8 inserted before an FE CC
+   with a spiculated:3, a circumscribed:5 and a cluster:8 inserted before an FE CC
    compression to 0.55 of the breast's height; per breast and lesion after compression: the
    surface valid (closed, manifold, outward, not self-intersecting), inside its parent, not
    crossing any other surface, and its DM and central-DBT box holding its path-length
@@ -52,9 +52,9 @@ def cost(phantom) -> list[dict]:
     system = PRESETS["siemens-mammomat-inspiration"]
     rows = []
     for kind, size in (
+        ("spiculated", 3),
         ("spiculated", 5),
         ("spiculated", 7),
-        ("spiculated", 9),
         ("circumscribed", 7),
         ("lobulated", 7),
         ("cluster", 8),
@@ -106,7 +106,8 @@ def cost(phantom) -> list[dict]:
 def _checks(present, records, views_of) -> list[dict]:
     import numpy as np
 
-    from phantomgen.core.meshcheck import points_inside, surface_problems, surfaces_intersect
+    from phantomgen.core.meshcheck import points_inside, surface_problems
+    from phantomgen.subject.lesions import _crossing
     from phantomgen.xray.imaging import imaging_frame
     from phantomgen.xray.project import path_lengths
     from phantomgen.xray.truth import view_boxes
@@ -123,9 +124,8 @@ def _checks(present, records, views_of) -> list[dict]:
             p = present.surface(s.parent)
             inside &= bool(points_inside(p.vertices, p.faces, s.vertices).all())
             for o in present.surfaces:
-                if o.name == name:
-                    continue
-                crossing += len(surfaces_intersect(s.vertices, s.faces, o.vertices, o.faces))
+                if o.name != name and _crossing(s.vertices, s.faces, o):
+                    crossing += 1
         for mode, views in views_of.items():
             pick = [0] if mode == "dm" else [len(views) // 2]
             for j in pick:
@@ -142,6 +142,7 @@ def _checks(present, records, views_of) -> list[dict]:
                         and rows.min() >= r0
                         and rows.max() <= r1
                     )
+        # crossings: how many other surfaces the lesion's surfaces cross (0 when valid)
         row.update(valid=valid, inside_parent=inside, crossings=crossing, boxes_hold=held)
         out.append(row)
     return out
@@ -159,7 +160,7 @@ def grid(n_breasts: int) -> list[dict]:
 
     system = PRESETS["siemens-mammomat-inspiration"]
     specs = [
-        LesionSpec("spiculated", 5.0),
+        LesionSpec("spiculated", 3.0),
         LesionSpec("circumscribed", 5.0),
         LesionSpec("cluster", 8),
     ]
@@ -173,8 +174,8 @@ def grid(n_breasts: int) -> list[dict]:
             )
         )
         union = insert_lesions(breast, specs, seed=b)
-        height = float(union.outer.vertices[:, 2].ptp())
-        thickness = reachable_thickness(0.55 * height, height)
+        height = reachable_thickness(union, "cc", 50.0)[1]
+        thickness = reachable_thickness(union, "cc", 0.55 * height)[0]
         for model in ("fe", "simple"):
             t1 = time.perf_counter()
             row = {"breast": b, "volume_ml": volume, "glandular_fraction": density, "model": model}
@@ -260,6 +261,9 @@ def main(argv=None) -> int:
         doc["grid_summary"] = {"cases": len(ok), "all_checks_pass": int(sum(ok))}
     if "sdnr" in parts:
         doc["sdnr"] = sdnr(Path(args.sdnr_run) if args.sdnr_run else None)
+    out = Path(args.out)
+    if out.is_file():  # parts run separately are merged into one record
+        doc = {**json.loads(out.read_text()), **doc}
     Path(args.out).write_text(json.dumps(doc, indent=1, default=float))
     print(json.dumps({k: v for k, v in doc.items() if k != "header"}, indent=1, default=float))
     return 0

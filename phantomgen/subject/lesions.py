@@ -272,13 +272,19 @@ def _common_parent(phantom: SurfacePhantom, deepest: np.ndarray) -> int:
 
 
 def _crossing(v, f, surface: Surface) -> bool:
-    """Whether the mesh ``(v, f)`` and ``surface`` intersect (only faces near it tested)."""
+    """Whether the mesh ``(v, f)`` and ``surface`` intersect (only faces near the other's
+    bounding box tested)."""
     lo, hi = v.min(axis=0), v.max(axis=0)
     tri = surface.vertices[surface.faces]
     near = np.all((tri.max(axis=1) >= lo) & (tri.min(axis=1) <= hi), axis=1)
     if not near.any():
         return False
-    return len(surfaces_intersect(v, f, surface.vertices, surface.faces[near])) > 0
+    slo, shi = tri[near].min(axis=(0, 1)), tri[near].max(axis=(0, 1))
+    own = v[f]
+    mine = np.all((own.max(axis=1) >= slo) & (own.min(axis=1) <= shi), axis=1)
+    if not mine.any():
+        return False
+    return len(surfaces_intersect(v, f[mine], surface.vertices, surface.faces[near])) > 0
 
 
 def _manifold(vertices, faces):
@@ -548,7 +554,9 @@ def _assemble(phantom, records, lesion_surfaces, seed, placement) -> SurfacePhan
         for j, name in enumerate(names):
             v, f = shape.meshes[j]
             grown = shape.grown(j, 1, centre)[0]
-            parent = _common_parent(phantom, deepest_surfaces(phantom, grown))
+            # a subsample decides the parent (the whole lesion is checked once carved)
+            probe = grown[:: max(1, len(grown) // 50_000)]
+            parent = _common_parent(phantom, deepest_surfaces(phantom, probe))
             if parent < 0:
                 raise LesionError(f"lesion {rec['id']} reaches outside the breast")
             parents.append(surfaces[parent].name)

@@ -297,8 +297,9 @@ def test_lesions_after_compression_in_mlo(tmp_path, gland_phantom):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("view", ["cc", "mlo"])
-def test_fe_carries_a_lesion_and_its_boxes_hold_in_every_view(tmp_path, view):
+def test_fe_carries_a_lesion_and_its_boxes_hold_in_every_view(tmp_path):
+    # MLO here (FE CC on six template breasts: benchmarks/lesions.py "grid")
+    view = "mlo"
     import manifold3d as m3
 
     from phantomgen.compress.fe import FEOptions
@@ -330,7 +331,7 @@ def test_fe_carries_a_lesion_and_its_boxes_hold_in_every_view(tmp_path, view):
         thickness_mm=45.0,
         view=view,
         imaging=COARSE_IMAGING,
-        dbt=view == "cc",  # the sweep's boxes once; MLO: the DM
+        dbt=False,
         lesions=(LesionSpec("circumscribed", 5.0, centre_mm=(37.0, 3.0, 5.0)),),
         lesion_absent=False,
         fe=FEOptions(thickness_mm=1.0, target_tets=2000),

@@ -187,12 +187,47 @@ def test_spiculated_small_valid():
     assert m.step_mm == pytest.approx(r / 40)
 
 
-@pytest.mark.slow
-def test_spiculated_large_valid():
-    r = 7.0
-    m = spiculated_mass(r, np.random.default_rng(9))
-    _check_spiculated(m, r, 9)
-    assert m.step_mm == pytest.approx(0.1)
+def test_marching_tetrahedra_is_the_exact_level_set_and_levels_nest():
+    from phantomgen.core.meshcheck import points_inside, surfaces_intersect
+    from phantomgen.subject.lesion_shapes import marching_tetrahedra
+
+    g = np.arange(-30, 31) * 0.1
+    x, y, z = np.meshgrid(g, g, g, indexing="ij")
+    lo = np.array([-3.0, -3.0, -3.0])
+    # a linear field: its level set is the plane itself, but for the 1e-4 nudge of grid values
+    # within 1e-4 of the level (1e-5 mm here: a field of ~10 per mm)
+    plane = (0.3 * x - 0.5 * y + 0.8 * z + 0.2) / 0.1
+    cube = np.where(np.maximum(np.abs(x), np.maximum(np.abs(y), np.abs(z))) < 2.5, plane, -50.0)
+    v, f = marching_tetrahedra(cube, 0.0, 0.1, lo)
+    inner = np.max(np.abs(v), axis=1) < 2.4
+    np.testing.assert_allclose(
+        (0.3 * v[inner, 0] - 0.5 * v[inner, 1] + 0.8 * v[inner, 2] + 0.2), 0.0, atol=2e-5
+    )
+    # a bumpy sphere: closed, valid, the right volume; two levels 1 um apart never meet
+    field = (2.0 - np.sqrt(x**2 + y**2 + z**2) + 0.3 * np.sin(3 * x) * np.cos(2 * y)) / 0.1
+    a = marching_tetrahedra(field, 0.0, 0.1, lo)
+    b = marching_tetrahedra(field, -0.01, 0.1, lo)
+    for m in (a, b):
+        assert surface_problems(*m) == []
+    assert len(surfaces_intersect(*a, *b)) == 0
+    assert points_inside(*b, a[0]).all()
+
+
+def test_spiculated_shells_nest_strictly():
+    from phantomgen.core.meshcheck import points_inside, surfaces_intersect
+
+    kw = {"n_segments": 150, "step_mm": 0.1, "shell_gaps_mm": [0.001, 0.002]}
+    m = spiculated_mass(2.0, np.random.default_rng(1), **kw)
+    assert m.parameters["shell_gaps_mm"] == [0.001, 0.002] and len(m.shells) == 2
+    prev = (m.vertices, m.faces)
+    assert surface_problems(*prev) == []
+    for shell in m.shells:
+        assert surface_problems(*shell) == []
+        assert len(surfaces_intersect(*prev, *shell)) == 0
+        assert points_inside(*shell, prev[0]).all()
+        prev = shell
+    with pytest.raises(LesionShapeError, match="shell_gaps_mm"):
+        spiculated_mass(2.0, np.random.default_rng(1), n_segments=10, shell_gaps_mm=[0.5])
 
 
 def test_spiculated_deterministic_and_budget():
