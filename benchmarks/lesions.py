@@ -11,9 +11,10 @@
    surface valid (closed, manifold, outward, not self-intersecting), inside its parent, not
    crossing any other surface, and its DM and central-DBT box holding its path-length
    footprint.  The same for the simple model.
-3. ``sdnr``: ``phantomgen run --mass spiculated:7 --calc cluster:8`` on the default breast
-   (FE CC 50 mm, DM + DBT, AEC): each lesion's DM SDNR from ``images/truth.json`` (the
-   lesion-present / -absent pair at the same exposure and noise seed).
+3. ``sdnr``: ``phantomgen run --mass MASS --calc cluster:8 --lesion-seed 1`` (``--sdnr-mass``,
+   default spiculated:7) on the default breast (FE CC 50 mm, DM + DBT, AEC): each lesion's DM
+   SDNR from ``images/truth.json`` (the lesion-present / -absent pair at the same exposure and
+   noise seed), per speck for the cluster.
 
 The peer, VICTRE's breastMass + voxel insertion after compression, is C++ and not installable
 here; its published defaults are what the shapes start from (docs/lesions.md).
@@ -211,16 +212,25 @@ def grid(n_breasts: int) -> list[dict]:
     return rows
 
 
-def sdnr(run_dir: Path | None) -> dict:
+def sdnr(run_dir: Path | None, masses: list[str]) -> dict:
     from phantomgen.pipeline.run import RunConfig, run
-    from phantomgen.subject.lesions import LesionSpec
+    from phantomgen.subject.lesions import parse_lesion
 
     out = run_dir or Path(tempfile.mkdtemp(prefix="lesion-sdnr-"))
-    config = RunConfig(
-        lesions=(LesionSpec("spiculated", 7.0), LesionSpec("cluster", 8)), lesion_seed=1
-    )
+    lesions = tuple(parse_lesion(m) for m in masses) + (parse_lesion("cluster:8", "--calc"),)
+    config = RunConfig(lesions=lesions, lesion_seed=1)
     t0 = time.perf_counter()
-    doc = run(out, _default_breast, {"kind": "template-morph", "default": True}, config)
+    from phantomgen.core.version import __version__
+    from templates import DEFAULT_LIBRARY, DEFAULT_REQUEST
+
+    record = {  # what `phantomgen run` records for its default subject (a run folder of it
+        # made by the CLI is reused)
+        "kind": "template-morph",
+        "request": DEFAULT_REQUEST.to_dict(),
+        "library": str(DEFAULT_LIBRARY.name),
+        "software": __version__,
+    }
+    doc = run(out, _default_breast, record, config)
     truth = json.loads((out / "images" / "truth.json").read_text())
     res = {"folder": str(out), "wall_s": time.perf_counter() - t0, "timings": doc["timings"]}
     res["dm_mas"] = doc["images"]["dm"]["total_mas"]
@@ -243,6 +253,9 @@ def main(argv=None) -> int:
     ap.add_argument("--breasts", type=int, default=6)
     ap.add_argument("--parts", default="cost,grid,sdnr")
     ap.add_argument("--sdnr-run", default=None, help="run folder for the SDNR run (kept)")
+    ap.add_argument(
+        "--sdnr-mass", action="append", default=None, help="masses of the SDNR run (spiculated:7)"
+    )
     args = ap.parse_args(argv)
     parts = args.parts.split(",")
     doc = {"header": record_header(argv)}
@@ -260,7 +273,9 @@ def main(argv=None) -> int:
         ]
         doc["grid_summary"] = {"cases": len(ok), "all_checks_pass": int(sum(ok))}
     if "sdnr" in parts:
-        doc["sdnr"] = sdnr(Path(args.sdnr_run) if args.sdnr_run else None)
+        doc["sdnr"] = sdnr(
+            Path(args.sdnr_run) if args.sdnr_run else None, args.sdnr_mass or ["spiculated:7"]
+        )
     out = Path(args.out)
     if out.is_file():  # parts run separately are merged into one record
         doc = {**json.loads(out.read_text()), **doc}

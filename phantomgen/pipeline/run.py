@@ -290,7 +290,6 @@ def run(
         t0 = time.perf_counter()
         lesion_digest = _digest({"subject": subject_digest, **lesion_params, "v": __version__})
         source = _lesioned(out / "lesions", phantom, config, lesion_digest, report)
-        subject_digest = lesion_digest  # the compression's input is the lesioned subject
         timings["lesions_s"] = time.perf_counter() - t0
 
     # 2. Compression (FE by default; the seed's simple model as baseline).
@@ -307,7 +306,10 @@ def run(
     comp_params = {
         k: v for k, v in params.items() if k not in imaging_keys and not k.startswith("lesion")
     }
-    comp_digest = _digest({"subject": subject_digest, **comp_params, "v": __version__})
+    comp_inputs = {"subject": subject_digest, **comp_params, "v": __version__}
+    if source is not phantom:  # lesions inserted before: the compression's input changed
+        comp_inputs["lesions"] = lesion_digest
+    comp_digest = _digest(comp_inputs)
     comp_dir = out / "compressed"
     compressed = _reuse(comp_dir, comp_digest)
     if compressed is None:

@@ -1,6 +1,7 @@
 """phantomgen run's orchestration on a small analytic subject (fast)."""
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -272,6 +273,12 @@ def test_a_run_with_a_lesion_has_truth_and_a_lesion_absent_twin(tmp_path, gland_
     # a 1.06 g/cm3 mass replacing 75-100 % gland: a faint but positive signal
     assert mass["sdnr_dm"]["signal_adu"] > 0 and mass["sdnr_dm"]["sdnr"] > 0
     assert doc["lesions"]["sdnr_dm"] == [mass["sdnr_dm"]["sdnr"]]
+    # another lesion seed: the lesioned subject and its compression are made again
+    stamp = (tmp_path / "compressed" / ".digest").read_text()
+    run(tmp_path, lambda: gland_phantom, {"kind": "test"}, replace(config, lesion_seed=3))
+    assert (tmp_path / "compressed" / ".digest").read_text() != stamp
+    moved = json.loads((tmp_path / "images" / "truth.json").read_text())["lesions"][0]
+    assert moved["before_compression"]["centre_mm"] != before["centre_mm"]
 
 
 @pytest.mark.slow
