@@ -118,7 +118,7 @@ def _checks(present, records, views_of) -> list[dict]:
     boxes = {mode: view_boxes(placed, records, views) for mode, views in views_of.items()}
     for k, rec in enumerate(records):
         row = {"lesion": f"{rec['kind']}:{rec['size']:g}", "parent": rec["parent"]}
-        valid, inside, crossing, held = True, True, 0, True
+        valid, inside, crossing, held, crossed = True, True, 0, True, []
         for name in rec["surfaces"]:
             s = present.surface(name)
             valid &= surface_problems(s.vertices, s.faces) == []
@@ -127,6 +127,7 @@ def _checks(present, records, views_of) -> list[dict]:
             for o in present.surfaces:
                 if o.name != name and _crossing(s.vertices, s.faces, o):
                     crossing += 1
+                    crossed.append(o.name)
         for mode, views in views_of.items():
             pick = [0] if mode == "dm" else [len(views) // 2]
             for j in pick:
@@ -144,7 +145,9 @@ def _checks(present, records, views_of) -> list[dict]:
                         and rows.max() <= r1
                     )
         # crossings: how many other surfaces the lesion's surfaces cross (0 when valid)
-        row.update(valid=valid, inside_parent=inside, crossings=crossing, boxes_hold=held)
+        row.update(
+            valid=valid, inside_parent=inside, crossings=crossing, crossed=crossed, boxes_hold=held
+        )
         out.append(row)
     return out
 
