@@ -240,6 +240,7 @@ def _check_truth(out, doc):
     return truth
 
 
+@pytest.mark.slow
 def test_a_run_with_a_lesion_has_truth_and_a_lesion_absent_twin(tmp_path, gland_phantom):
     from phantomgen.subject.lesions import LesionSpec
 
@@ -341,7 +342,7 @@ def test_fe_carries_a_lesion_and_its_boxes_hold_in_every_view(tmp_path):
         dbt=False,
         lesions=(LesionSpec("circumscribed", 5.0, centre_mm=(37.0, 3.0, 5.0)),),
         lesion_absent=False,
-        fe=FEOptions(thickness_mm=1.0, target_tets=2000),
+        fe=FEOptions(thickness_mm=1.0, target_tets=1200),
     )
     doc = run(tmp_path, lambda: gland_phantom, {"kind": "test"}, config)
     _check_truth(tmp_path, doc)

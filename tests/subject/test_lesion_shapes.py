@@ -176,6 +176,7 @@ def _verts_faces(m):
     return m.vertices, m.faces
 
 
+@pytest.mark.slow
 def test_spiculated_small_valid():
     r = 2.5
     m = spiculated_mass(r, np.random.default_rng(8))
@@ -213,6 +214,7 @@ def test_marching_tetrahedra_is_the_exact_level_set_and_levels_nest():
     assert points_inside(*b, a[0]).all()
 
 
+@pytest.mark.slow
 def test_spiculated_shells_nest_strictly():
     from phantomgen.core.meshcheck import points_inside, surfaces_intersect
 

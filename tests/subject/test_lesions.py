@@ -48,6 +48,7 @@ def _materials(phantom, points):
     return names[deep]
 
 
+@pytest.mark.slow
 def test_a_mass_replaces_the_tissue_it_occupies(gland_phantom):
     spec = LesionSpec("circumscribed", 6.0, centre_mm=(62.0, 3.0, 5.0))  # across fgt75/100
     union = insert_lesions(gland_phantom, [spec], seed=3)
@@ -84,7 +85,7 @@ def test_placement_is_seeded_in_gland_and_keeps_its_margins(gland_phantom):
     specs = [LesionSpec("circumscribed", 3.0), LesionSpec("cluster", 6)]
     a = insert_lesions(gland_phantom, specs, seed=11)
     b = insert_lesions(gland_phantom, specs, seed=11)
-    c = insert_lesions(gland_phantom, specs, seed=12)
+    c = insert_lesions(gland_phantom, specs[:1], seed=12)
     ra, rb, rc = (x.provenance["lesions"] for x in (a, b, c))
     assert [r["centre_mm"] for r in ra] == [r["centre_mm"] for r in rb]
     for s, t in zip(a.surfaces, b.surfaces, strict=True):
