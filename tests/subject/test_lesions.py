@@ -113,6 +113,7 @@ def test_placement_is_seeded_in_gland_and_keeps_its_margins(gland_phantom):
     validate_phantom(present)
 
 
+@pytest.mark.slow
 def test_bad_placements_are_named(gland_phantom):
     with pytest.raises(LesionError, match="not in fibroglandular tissue"):
         insert_lesions(gland_phantom, [LesionSpec("circumscribed", 3.0, centre_mm=(10, 0, 30))], 1)

@@ -17,7 +17,8 @@ ROTATING = SystemGeometry("truth-rot", 650.0, 600.0, 0.25, 15.0, 5, detector_rot
 @pytest.fixture(scope="module")
 def masses():
     rng = np.random.default_rng(4)
-    return {"spiculated": spiculated_mass(2.5, rng), "circumscribed": circumscribed_mass(2.5, rng)}
+    spiculated = spiculated_mass(2.5, rng, n_segments=300, step_mm=0.1)  # 300 of 1,360: fast
+    return {"spiculated": spiculated, "circumscribed": circumscribed_mass(2.5, rng)}
 
 
 @pytest.mark.parametrize("geometry", [SWEEP, ROTATING], ids=["stationary", "rotating"])
