@@ -86,8 +86,3 @@ def lesion_pair(phantom: SurfacePhantom) -> tuple[SurfacePhantom, SurfacePhantom
         SurfacePhantom(tuple(absent), None, provenance, phantom.compression),
         sources,
     )
-
-
-def lesion_surfaces(phantom: SurfacePhantom, record: dict) -> list[Surface]:
-    """The surfaces of one lesion record (``provenance["lesions"][i]``)."""
-    return [phantom.surface(name) for name in record["surfaces"]]
